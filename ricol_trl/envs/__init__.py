@@ -1,0 +1,73 @@
+"""Text environments and their registry.
+
+``make_env("babyai/goto")``, ``make_env("babaisai/goto_win")`` or ``make_env("keydoor")`` build an
+environment from its id. Each family lives in its own module, which exposes ``ENV_IDS`` (the ids
+it serves, without the family prefix) and ``make(name, **kwargs)``; families are imported only
+when first used, so importing :mod:`ricol_trl.envs` stays cheap.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from typing import Any, Callable
+
+from .base import GymnasiumTextEnv, TextEnv, invalid_action_notice, is_text_env, parse_action, validate_action_set
+
+__all__ = [
+    "TextEnv",
+    "GymnasiumTextEnv",
+    "is_text_env",
+    "parse_action",
+    "validate_action_set",
+    "invalid_action_notice",
+    "make_env",
+    "register_env",
+    "list_envs",
+]
+
+# family prefix -> module (relative to this package) that provides ENV_IDS and make(name, **kw)
+_FAMILIES: dict[str, str] = {
+    "babyai": ".babyai",
+    "babaisai": ".babaisai",
+    "keydoor": ".keydoor",
+}
+_CUSTOM: dict[str, Callable[..., Any]] = {}
+
+
+def register_env(env_id: str, factory: Callable[..., Any]) -> None:
+    """Register ``factory(**kwargs) -> text env`` under ``env_id`` for :func:`make_env`."""
+    if not env_id or not isinstance(env_id, str):
+        raise ValueError("env_id must be a non-empty string")
+    _CUSTOM[env_id] = factory
+
+
+def _family_module(family: str):
+    return importlib.import_module(_FAMILIES[family], __name__)
+
+
+def list_envs() -> list[str]:
+    """Every environment id :func:`make_env` accepts."""
+    ids = list(_CUSTOM)
+    for family in _FAMILIES:
+        module = _family_module(family)
+        ids += [f"{family}/{name}" if name else family for name in module.ENV_IDS]
+    return ids
+
+
+def make_env(env_id: str, **kwargs: Any):
+    """Build the text environment named ``env_id`` (see :func:`list_envs`).
+
+    Raises ``ValueError`` naming the closest known ids when ``env_id`` is unknown.
+    """
+    if env_id in _CUSTOM:
+        return _CUSTOM[env_id](**kwargs)
+    family, _, name = env_id.partition("/")
+    if family in _FAMILIES:
+        module = _family_module(family)
+        if name in module.ENV_IDS:
+            return module.make(name, **kwargs)
+    known = list_envs()
+    close = difflib.get_close_matches(env_id, known, n=5, cutoff=0.5)
+    hint = f" Did you mean: {', '.join(close)}?" if close else f" Known ids: {', '.join(known[:12])}, ..."
+    raise ValueError(f"unknown environment id {env_id!r}.{hint}")

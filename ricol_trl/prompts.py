@@ -1,0 +1,81 @@
+"""Prompts: how a state of a text environment is shown to the policy.
+
+A prompt is a chat (a list of ``{"role", "content"}`` messages) in BALROG's structure:
+
+1. ``system``: the environment's :attr:`~ricol_trl.envs.TextEnv.instruction` (the game, its
+   actions with one-line descriptions, tips, and the goal last);
+2. the last ``history_window`` steps as alternating turns: ``user`` = that step's observation,
+   ``assistant`` = the action taken;
+3. ``user``: the current observation, then the question asking for the next action.
+
+**Feedback** (the Reflector's hindsight text for this state, used by RICL) goes at one of the
+places of :data:`FEEDBACK_POSITIONS`:
+
+* ``"after_observation"`` (default): in the last user message, right after the current observation
+  and before the question -- the placement that moves the default model the most;
+* ``"before_observation"``: in the last user message, before the current observation;
+* ``"system"``: appended to the system message.
+
+A prompt with ``feedback=None`` is byte-identical to the policy's own prompt, so pi and pi' differ
+only by the inserted text.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+__all__ = [
+    "FEEDBACK_POSITIONS",
+    "DEFAULT_QUESTION",
+    "FEEDBACK_HEADER",
+    "build_messages",
+]
+
+FEEDBACK_POSITIONS = ("after_observation", "before_observation", "system")
+DEFAULT_QUESTION = "What is your next action? Answer with one of the actions only."
+FEEDBACK_HEADER = "Feedback on this situation, from hindsight:"
+
+
+def build_messages(
+    instruction: str,
+    observation: str,
+    history: Sequence[tuple[str, str]] = (),
+    history_window: int = 2,
+    feedback: str | None = None,
+    feedback_position: str = "after_observation",
+    question: str = DEFAULT_QUESTION,
+) -> list[dict[str, str]]:
+    """Build the chat messages for one state.
+
+    Args:
+        instruction: the system prompt (the environment's ``instruction``).
+        observation: the current observation text.
+        history: earlier ``(observation, action)`` pairs of the episode, oldest first; only the
+            last ``history_window`` are shown.
+        history_window: how many past pairs to show (``0`` shows none). Default 2, as in the
+            paper's BabyAI prompts.
+        feedback: Reflector feedback to insert, or ``None`` for the policy's plain prompt.
+        feedback_position: where the feedback goes, one of :data:`FEEDBACK_POSITIONS`.
+        question: the closing request for an action.
+    """
+    if history_window < 0:
+        raise ValueError(f"history_window must be >= 0, got {history_window}")
+    if feedback_position not in FEEDBACK_POSITIONS:
+        raise ValueError(f"feedback_position must be one of {FEEDBACK_POSITIONS}, got {feedback_position!r}")
+    system = instruction
+    if feedback is not None and feedback_position == "system":
+        system = f"{instruction}\n\n{FEEDBACK_HEADER}\n{feedback}"
+    messages = [{"role": "system", "content": system}]
+    shown = list(history)[-history_window:] if history_window else []
+    for past_observation, past_action in shown:
+        messages.append({"role": "user", "content": f"Observation:\n{past_observation}"})
+        messages.append({"role": "assistant", "content": past_action})
+    parts = []
+    if feedback is not None and feedback_position == "before_observation":
+        parts.append(f"{FEEDBACK_HEADER}\n{feedback}")
+    parts.append(f"Observation:\n{observation}")
+    if feedback is not None and feedback_position == "after_observation":
+        parts.append(f"{FEEDBACK_HEADER}\n{feedback}")
+    parts.append(question)
+    messages.append({"role": "user", "content": "\n\n".join(parts)})
+    return messages

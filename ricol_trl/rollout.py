@@ -1,0 +1,325 @@
+"""Multi-turn rollouts: N text environments side by side, one batched policy call per step.
+
+:func:`collect_rollouts` plays ``num_episodes`` episodes with ``num_envs`` environments live at
+once. At every step all live environments are prompted together (one batched scoring or
+generation call), each acts, and finished environments start the next episode until the quota is
+met. The result is a ``datasets.Dataset`` in the schema of :mod:`ricol_trl.trajectories`.
+
+Policies (anything with ``act(prompts, action_sets, greedy) -> list[Decision]``):
+
+* :class:`ScoringPolicy` -- the default: scores the finite action set with
+  :class:`~ricol_trl.scoring.ActionScorer` and samples (temperature) or takes the argmax;
+* :class:`GenerationPolicy` -- free-text mode: generates an answer and parses an action from it
+  (BALROG's rule: the answer is valid when it names one of the actions), for environments without
+  a finite action set or to study free generation.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import datasets
+import torch
+
+from .envs import make_env, parse_action
+from .prompts import build_messages
+from .scoring import ActionScorer
+from .trajectories import FEATURES, SCHEMA_VERSION, state_json
+
+__all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "collect_rollouts", "RandomPolicy"]
+
+
+@dataclass
+class Decision:
+    """One policy decision: the output text, the index of the action it names (-1: none), and
+    the log-probabilities over the action set (empty in free-text mode)."""
+
+    text: str
+    index: int
+    logprobs: list[float] = field(default_factory=list)
+
+
+class ScoringPolicy:
+    """Act by scoring every action of the finite action set (see :mod:`ricol_trl.scoring`).
+
+    Args:
+        model: causal LM, or an :class:`~ricol_trl.scoring.ActionScorer` (then ``tokenizer`` and
+            the scorer keywords are ignored).
+        tokenizer: its tokenizer.
+        temperature: sampling temperature over the action set (applied to the logits of every
+            token, as in generation); ``greedy=True`` in :meth:`act` takes the argmax instead.
+        seed: seed of the sampling generator (``None``: nondeterministic).
+        **scorer_kwargs: passed to :class:`~ricol_trl.scoring.ActionScorer` (``method``,
+            ``batch_size``, ``precision``, ...).
+    """
+
+    def __init__(self, model, tokenizer=None, temperature: float = 1.0, seed: int | None = 0, **scorer_kwargs):
+        self.scorer = model if isinstance(model, ActionScorer) else ActionScorer(
+            model, tokenizer, temperature=temperature, **scorer_kwargs
+        )
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        else:
+            self.generator.seed()
+
+    def act(self, prompts: Sequence[list[dict]], action_sets: Sequence[list[str]], greedy: bool = False) -> list[Decision]:
+        """Choose one action per prompt; ``action_sets[i]`` must be non-empty."""
+        if any(not a for a in action_sets):
+            raise ValueError("ScoringPolicy needs a finite action set; use GenerationPolicy for free-text games")
+        scores = self.scorer.score(prompts, action_sets)
+        decisions = []
+        for b, action_set in enumerate(action_sets):
+            logprobs = scores.logprobs[b, : len(action_set)]
+            if greedy:
+                index = int(torch.argmax(logprobs))
+            else:
+                index = int(torch.multinomial(logprobs.exp(), 1, generator=self.generator))
+            decisions.append(Decision(action_set[index], index, logprobs.tolist()))
+        return decisions
+
+
+class RandomPolicy:
+    """Uniformly random actions (a baseline and a cheap policy for tests)."""
+
+    def __init__(self, seed: int | None = 0):
+        self.rng = random.Random(seed)
+
+    def act(self, prompts, action_sets, greedy: bool = False) -> list[Decision]:
+        decisions = []
+        for action_set in action_sets:
+            index = self.rng.randrange(len(action_set))
+            decisions.append(Decision(action_set[index], index, [-math.log(len(action_set))] * len(action_set)))
+        return decisions
+
+
+class GenerationPolicy:
+    """Free-text mode: generate an answer, then parse the action it names.
+
+    Args:
+        model, tokenizer: a causal LM with a chat template.
+        max_new_tokens: generation budget per answer (default 24).
+        temperature: sampling temperature (``greedy=True`` in :meth:`act` decodes greedily).
+        seed: torch seed set before sampling (``None``: leave the global RNG alone).
+    """
+
+    def __init__(self, model, tokenizer, max_new_tokens: int = 24, temperature: float = 1.0, seed: int | None = 0):
+        self.model = model
+        self.tokenizer = tokenizer
+        self.max_new_tokens = max_new_tokens
+        self.temperature = temperature
+        self.seed = seed
+
+    @torch.no_grad()
+    def act(self, prompts, action_sets, greedy: bool = False) -> list[Decision]:
+        texts = [self.tokenizer.apply_chat_template(p, tokenize=False, add_generation_prompt=True) for p in prompts]
+        side = self.tokenizer.padding_side
+        self.tokenizer.padding_side = "left"
+        try:
+            batch = self.tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False)
+        finally:
+            self.tokenizer.padding_side = side
+        device = next(self.model.parameters()).device
+        if self.seed is not None and not greedy:
+            torch.manual_seed(self.seed)
+            self.seed += 1
+        pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.tokenizer.eos_token_id
+        output = self.model.generate(
+            **{k: v.to(device) for k, v in batch.items()},
+            max_new_tokens=self.max_new_tokens,
+            do_sample=not greedy,
+            temperature=self.temperature if not greedy else None,
+            top_p=None,
+            top_k=None,
+            pad_token_id=pad_id,
+        )
+        answers = self.tokenizer.batch_decode(output[:, batch["input_ids"].shape[1] :], skip_special_tokens=True)
+        decisions = []
+        for answer, action_set in zip(answers, action_sets):
+            answer = answer.strip()
+            index = parse_action(answer, action_set) if action_set else None
+            decisions.append(Decision(answer, -1 if index is None else index, []))
+        return decisions
+
+
+EnvSpec = Any  # an env id string, a zero-argument factory, or a text-env instance
+
+
+def _make(spec: EnvSpec, env_kwargs: dict[str, Any]):
+    if isinstance(spec, str):
+        return make_env(spec, **env_kwargs)
+    if callable(spec) and not hasattr(spec, "step"):
+        return spec()
+    return spec
+
+
+@dataclass
+class _Slot:
+    env: Any
+    episode: int = -1
+    seed: int | None = None
+    observation: str = ""
+    state: Any = None
+    history: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
+
+
+def collect_rollouts(
+    policy,
+    envs: EnvSpec | Sequence[EnvSpec],
+    num_episodes: int,
+    num_envs: int = 8,
+    seed: int = 0,
+    seeds: Sequence[int] | None = None,
+    history_window: int = 2,
+    greedy: bool = False,
+    gamma: float = 1.0,
+    max_episode_steps: int | None = None,
+    episode_id_prefix: str = "",
+    env_kwargs: dict[str, Any] | None = None,
+    feedback_fn: Callable[[dict], str | None] | None = None,
+    progress: bool = True,
+    on_episode_end: Callable[[list[dict]], None] | None = None,
+) -> datasets.Dataset:
+    """Play ``num_episodes`` episodes and return one dataset row per step.
+
+    Args:
+        policy: a :class:`ScoringPolicy`, :class:`GenerationPolicy`, :class:`RandomPolicy` or
+            anything with the same ``act`` method.
+        envs: an environment id (``"babyai/goto"``), a factory, an instance, or a list of these;
+            episode i runs on ``envs[i % len(envs)]``'s kind of environment.
+        num_episodes: how many episodes to complete (> 0).
+        num_envs: environments live at once (each step scores all of them in one batch).
+        seed: episode i is reset with seed ``seed + i`` (unless ``seeds`` is given).
+        seeds: explicit reset seed per episode (length ``num_episodes``).
+        history_window: past (observation, action) pairs shown in the prompt (default 2).
+        greedy: act greedily instead of sampling.
+        gamma: discount of the ``return_to_go`` column (default 1.0).
+        max_episode_steps: optional hard cap (truncates) on top of the environment's own limit.
+        episode_id_prefix: prepended to the zero-padded episode index to form ``episode_id``.
+        env_kwargs: keyword arguments for environments given by id.
+        feedback_fn: optional ``feedback_fn(context) -> text | None`` inserted in the prompt while
+            acting (an in-context-updated policy, e.g. for evaluating pi' online); ``context`` has
+            ``env``, ``observation``, ``history``, ``step``.
+        progress: show a tqdm progress bar over episodes.
+        on_episode_end: called with an episode's rows when it finishes (e.g. to stream to disk).
+    """
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if history_window < 0:
+        raise ValueError(f"history_window must be >= 0, got {history_window}")
+    if seeds is not None and len(seeds) != num_episodes:
+        raise ValueError(f"{len(seeds)} seeds given for {num_episodes} episodes")
+    specs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
+    if not specs:
+        raise ValueError("no environments given")
+    env_kwargs = dict(env_kwargs or {})
+    # One environment object per (slot, spec kind); reusing them across episodes avoids rebuilding.
+    pool: dict[tuple[int, int], Any] = {}
+    slots: list[_Slot] = []
+    next_episode = 0
+    finished = 0
+    rows_out: list[dict] = []
+
+    def start(slot_index: int) -> _Slot | None:
+        nonlocal next_episode
+        if next_episode >= num_episodes:
+            return None
+        episode = next_episode
+        next_episode += 1
+        kind = episode % len(specs)
+        key = (slot_index, kind)
+        if key not in pool:
+            pool[key] = _make(specs[kind], env_kwargs)
+        env = pool[key]
+        episode_seed = int(seeds[episode]) if seeds is not None else seed + episode
+        observation, info = env.reset(seed=episode_seed)
+        return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_episodes, desc="episodes", unit="ep")
+    try:
+        for i in range(min(num_envs, num_episodes)):
+            slots.append(start(i))
+        while any(slot is not None for slot in slots):
+            live = [i for i, slot in enumerate(slots) if slot is not None]
+            prompts, action_sets = [], []
+            for i in live:
+                slot = slots[i]
+                feedback = None
+                if feedback_fn is not None:
+                    feedback = feedback_fn(
+                        {"env": slot.env, "observation": slot.observation, "history": slot.history, "step": len(slot.rows)}
+                    )
+                prompts.append(
+                    build_messages(slot.env.instruction, slot.observation, slot.history, history_window, feedback=feedback)
+                )
+                action_sets.append(list(slot.env.actions or []))
+            decisions = policy.act(prompts, action_sets, greedy=greedy)
+            for i, prompt, action_set, decision in zip(live, prompts, action_sets, decisions):
+                slot = slots[i]
+                text = decision.text
+                next_observation, reward, terminated, truncated, info = slot.env.step(text)
+                step = len(slot.rows)
+                if max_episode_steps is not None and step + 1 >= max_episode_steps and not terminated:
+                    truncated = True
+                played = info.get("action_played", text)
+                slot.rows.append(
+                    {
+                        "schema_version": SCHEMA_VERSION,
+                        "episode_id": f"{episode_id_prefix}{slot.episode:06d}",
+                        "env_id": str(getattr(slot.env, "env_id", type(slot.env).__name__)),
+                        "seed": -1 if slot.seed is None else slot.seed,
+                        "step": step,
+                        "mission": slot.env.mission,
+                        "observation": slot.observation,
+                        "next_observation": next_observation,
+                        "prompt": prompt,
+                        "actions": action_set,
+                        "action": text,
+                        "action_index": decision.index,
+                        "action_played": played,
+                        "valid_action": bool(info.get("valid_action", decision.index >= 0)),
+                        "action_logprobs": decision.logprobs,
+                        "reward": float(reward),
+                        "return_to_go": 0.0,
+                        "terminated": bool(terminated),
+                        "truncated": bool(truncated and not terminated),
+                        "episode_success": False,
+                        "env_state": state_json(slot.state),
+                    }
+                )
+                slot.history.append((slot.observation, played))
+                slot.observation = next_observation
+                slot.state = info.get("state")
+                if terminated or truncated:
+                    success = bool(info.get("success", reward > 0 and terminated))
+                    ret = 0.0
+                    for row in reversed(slot.rows):
+                        ret = row["reward"] + gamma * ret
+                        row["return_to_go"] = ret
+                        row["episode_success"] = success
+                    if on_episode_end is not None:
+                        on_episode_end(slot.rows)
+                    rows_out.extend(slot.rows)
+                    finished += 1
+                    if bar is not None:
+                        bar.update(1)
+                    slots[i] = start(i)
+    finally:
+        if bar is not None:
+            bar.close()
+        for env in pool.values():
+            close = getattr(env, "close", None)
+            if close is not None:
+                close()
+    rows_out.sort(key=lambda row: (row["episode_id"], row["step"]))
+    return datasets.Dataset.from_list(rows_out, features=FEATURES)

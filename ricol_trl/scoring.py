@@ -1,0 +1,501 @@
+"""Action-set scoring: log pi(a | x) of every action of a finite set, for a batch of prompts.
+
+This is the hot path of RICL: every visited state is scored twice (without and with feedback).
+:class:`ActionScorer` makes a batch of states cost about one forward pass over the tokens that are
+new to it:
+
+* the **shared prefix** of the batch's prompts (the instruction, identical for every step of an
+  episode and usually of a whole task) is run once and its KV cache is kept (LRU, keyed by its
+  tokens and by the model's weights, so it is recomputed after an optimizer step);
+* each state's remaining prompt tokens and its K action continuations are **packed into one
+  sequence** under a 4D attention mask: prompt tokens are causal, every continuation sees the
+  whole prompt and its own earlier tokens but not the other continuations, and continuation
+  positions restart right after the prompt (so each continuation is scored exactly as if it
+  followed the prompt alone);
+* states are batched (padded rows), and the vocabulary projection runs only at the positions that
+  predict continuation tokens.
+
+``method="naive"`` (K padded full sequences per state) and ``method="cache_copy"`` (prompt once,
+its cache copied to the K continuations) compute the same numbers and exist for tests and the
+benchmark.
+
+An action's score is the sum of its tokens' log-probabilities, the tokens being the action text
+followed by the chat template's end-of-turn token (``include_end=True``), so "pick up" is scored as
+a complete answer rather than as the prefix of a longer one. ``logprobs`` are these sums
+renormalised over the action set (a distribution over the K actions).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+
+__all__ = ["ActionScores", "ActionScorer", "encode_prompt", "completion_suffix", "SCORING_METHODS"]
+
+SCORING_METHODS = ("packed", "cache_copy", "naive")
+_MARK = "\u2063ACTION\u2063"
+
+
+@dataclass
+class ActionScores:
+    """Scores of a batch of B states over their action sets.
+
+    Attributes:
+        logprobs: ``[B, K]`` log pi(a|x) renormalised over each state's action set (``-inf`` pads
+            states with fewer than K actions).
+        sequence_logprobs: ``[B, K]`` unnormalised sums of the action tokens' log-probs.
+        token_logprobs: ``token_logprobs[b][k]`` is a 1-D tensor, the log-prob of each token of
+            action k at state b (action text then end-of-turn token).
+        completion_ids: ``completion_ids[b][k]``, the token ids that were scored for action k.
+        actions: the action set of each state.
+        token_logits: only with ``return_logits=True``: ``token_logits[b][k]`` is a
+            ``[n_tokens, vocab]`` tensor of temperature-scaled logits predicting each token.
+    """
+
+    logprobs: torch.Tensor
+    sequence_logprobs: torch.Tensor
+    token_logprobs: list[list[torch.Tensor]]
+    completion_ids: list[list[list[int]]]
+    actions: list[list[str]]
+    token_logits: list[list[torch.Tensor]] | None = None
+
+    @property
+    def probs(self) -> torch.Tensor:
+        """``[B, K]`` probabilities over each action set."""
+        return self.logprobs.exp()
+
+
+def encode_prompt(tokenizer, prompt: Sequence[dict] | str | Sequence[int]) -> list[int]:
+    """Token ids of a prompt: chat messages (rendered with the chat template and its generation
+    prompt), an already rendered string, or ids (returned as a list)."""
+    if isinstance(prompt, str):
+        return tokenizer(prompt, add_special_tokens=False)["input_ids"]
+    prompt = list(prompt)
+    if prompt and isinstance(prompt[0], dict):
+        if not getattr(tokenizer, "chat_template", None):
+            raise ValueError(
+                "the tokenizer has no chat template; set tokenizer.chat_template "
+                "(ricol_trl.models.CHATML_TEMPLATE is a ready ChatML one) or pass rendered strings"
+            )
+        text = tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
+        return tokenizer(text, add_special_tokens=False)["input_ids"]
+    return [int(t) for t in prompt]
+
+
+def completion_suffix(tokenizer) -> str:
+    """The text the chat template puts after an assistant answer, cut after the EOS token
+    (``"<|im_end|>"`` for ChatML). Empty when the tokenizer has no chat template."""
+    if not getattr(tokenizer, "chat_template", None):
+        return tokenizer.eos_token or ""
+    messages = [{"role": "user", "content": "x"}, {"role": "assistant", "content": _MARK}]
+    text = tokenizer.apply_chat_template(messages, tokenize=False)
+    suffix = text.split(_MARK, 1)[1] if _MARK in text else (tokenizer.eos_token or "")
+    eos = tokenizer.eos_token
+    if eos and eos in suffix:
+        suffix = suffix[: suffix.index(eos) + len(eos)]
+    return suffix
+
+
+def _cache_argument(model) -> str:
+    """transformers >= 5.x names the KV-cache argument ``cache`` (``past_key_values`` before)."""
+    parameters = inspect.signature(model.forward).parameters
+    return "cache" if "cache" in parameters else "past_key_values"
+
+
+def _decoder_and_head(model):
+    """The transformer body and the vocabulary projection of a causal LM (PEFT-wrapped or not)."""
+    base = model.get_base_model() if hasattr(model, "get_base_model") else model
+    decoder = base.get_decoder() if hasattr(base, "get_decoder") else None
+    head = base.get_output_embeddings() if hasattr(base, "get_output_embeddings") else None
+    if decoder is None or head is None or decoder is base:
+        return None, None
+    return decoder, head
+
+
+class ActionScorer:
+    """Score finite action sets under a causal LM, fast.
+
+    Args:
+        model: a ``transformers`` causal LM (PEFT-wrapped is fine).
+        tokenizer: its tokenizer, with a chat template for message prompts.
+        method: ``"packed"`` (default; shared-prefix KV cache + packed continuations),
+            ``"cache_copy"`` or ``"naive"``, see :data:`SCORING_METHODS`.
+        temperature: logits are divided by it before the softmax (default 1.0).
+        include_end: score the end-of-turn token after each action (default True).
+        batch_size: states per forward pass (default 16).
+        precision: ``"fp32"`` (default, exact) or ``"bf16"`` (autocast; faster on CPUs with bf16
+            support and on GPUs, moves log-probs by up to ~0.2 nats on SmolLM2).
+        prefix_cache_size: how many shared-prefix KV caches to keep (LRU, default 8).
+        min_extension: extend a cached prefix to a batch's longer common prefix only when that
+            adds at least this many tokens (default 16; a shorter extension costs an extra
+            forward call for little saving).
+    """
+
+    def __init__(
+        self,
+        model,
+        tokenizer,
+        method: str = "packed",
+        temperature: float = 1.0,
+        include_end: bool = True,
+        batch_size: int = 16,
+        precision: str = "fp32",
+        prefix_cache_size: int = 8,
+        min_extension: int = 16,
+    ):
+        if method not in SCORING_METHODS:
+            raise ValueError(f"method must be one of {SCORING_METHODS}, got {method!r}")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.model = model
+        self.tokenizer = tokenizer
+        self.method = method
+        self.temperature = float(temperature)
+        self.include_end = include_end
+        self.batch_size = batch_size
+        self.precision = precision
+        self.prefix_cache_size = prefix_cache_size
+        self.min_extension = min_extension
+        self._tuner_layers: list | None = None
+        self._prefix_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
+        self._completion_cache: dict[str, list[int]] = {}
+        self._suffix = completion_suffix(tokenizer) if include_end else ""
+        self.stats = {"forward_calls": 0, "tokens_forwarded": 0, "prefix_hits": 0, "prefix_misses": 0}
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def completion_ids(self, action: str) -> list[int]:
+        """Token ids scored for ``action``: its text, then the end-of-turn suffix."""
+        ids = self._completion_cache.get(action)
+        if ids is None:
+            ids = self.tokenizer(action + self._suffix, add_special_tokens=False)["input_ids"]
+            if not ids:
+                raise ValueError(f"action {action!r} encodes to no tokens")
+            self._completion_cache[action] = ids
+        return ids
+
+    def clear_cache(self) -> None:
+        """Drop the shared-prefix KV caches (they are also invalidated automatically when any
+        parameter is modified in place, e.g. by an optimizer step)."""
+        self._prefix_cache.clear()
+
+    def _weights_version(self) -> tuple:
+        """A cheap fingerprint of the function the model computes now.
+
+        Every in-place update (optimizer.step, load_state_dict) bumps a tensor's ``_version``, so
+        their sum changes with the weights; PEFT adapters add which adapters are active and
+        whether they are disabled (``with model.disable_adapter():`` gives the reference policy).
+        """
+        if self._tuner_layers is None:
+            try:
+                from peft.tuners.tuners_utils import BaseTunerLayer
+            except ImportError:  # peft is a dependency, but keep scoring usable without it
+                BaseTunerLayer = ()
+            self._tuner_layers = [m for m in self.model.modules() if isinstance(m, BaseTunerLayer)]
+        disabled = sum(bool(m.disable_adapters) for m in self._tuner_layers)
+        active = tuple(self._tuner_layers[0].active_adapters) if self._tuner_layers else ()
+        return sum(p._version for p in self.model.parameters()), disabled, active
+
+    def _autocast(self):
+        if self.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _call(self, module, input_ids: torch.Tensor, cache=None, **kwargs):
+        """Run ``module`` (the model or its decoder) on ``input_ids``, passing the KV cache under
+        the argument name this transformers version uses, and count the work."""
+        self.stats["forward_calls"] += 1
+        self.stats["tokens_forwarded"] += int(input_ids.numel())
+        if cache is not None:
+            kwargs[_cache_argument(module)] = cache
+        return module(input_ids=input_ids, **kwargs)
+
+    def _log_softmax(self, logits: torch.Tensor) -> torch.Tensor:
+        return torch.log_softmax(logits.float() / self.temperature, dim=-1)
+
+    # ------------------------------------------------------------------ public API
+    @torch.no_grad()
+    def score(
+        self,
+        prompts: Sequence,
+        actions: Sequence[str] | Sequence[Sequence[str]],
+        return_logits: bool = False,
+    ) -> ActionScores:
+        """Score every action of each prompt.
+
+        Args:
+            prompts: B prompts, each chat messages, a rendered string, or token ids.
+            actions: one action set for all prompts (a list of strings) or one per prompt.
+            return_logits: also return the logits predicting each action token (for the
+                per-token KL of RICL's token-level advantages).
+        """
+        prompts = list(prompts)
+        if not prompts:
+            raise ValueError("no prompts to score")
+        if actions and isinstance(actions[0], str):
+            action_sets = [list(actions)] * len(prompts)
+        else:
+            action_sets = [list(a) for a in actions]
+        if len(action_sets) != len(prompts):
+            raise ValueError(f"{len(action_sets)} action sets for {len(prompts)} prompts")
+        for action_set in action_sets:
+            if not action_set:
+                raise ValueError("an action set is empty")
+        prompt_ids = [encode_prompt(self.tokenizer, p) for p in prompts]
+        for ids in prompt_ids:
+            if not ids:
+                raise ValueError("a prompt encodes to no tokens")
+        completions = [[self.completion_ids(a) for a in action_set] for action_set in action_sets]
+
+        token_logprobs: list[list[torch.Tensor]] = []
+        token_logits: list[list[torch.Tensor]] = []
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            with self._autocast():
+                for start in range(0, len(prompts), self.batch_size):
+                    chunk = slice(start, start + self.batch_size)
+                    run = {"packed": self._score_packed, "cache_copy": self._score_cache_copy, "naive": self._score_naive}
+                    lp, lg = run[self.method](prompt_ids[chunk], completions[chunk], return_logits)
+                    token_logprobs += lp
+                    token_logits += lg
+        finally:
+            self.model.train(was_training)
+
+        width = max(len(a) for a in action_sets)
+        sequence = torch.full((len(prompts), width), float("-inf"))
+        for b, per_action in enumerate(token_logprobs):
+            for k, values in enumerate(per_action):
+                sequence[b, k] = values.sum()
+        logprobs = sequence - torch.logsumexp(sequence, dim=-1, keepdim=True)
+        return ActionScores(
+            logprobs=logprobs,
+            sequence_logprobs=sequence,
+            token_logprobs=token_logprobs,
+            completion_ids=completions,
+            actions=action_sets,
+            token_logits=token_logits if return_logits else None,
+        )
+
+    # ------------------------------------------------------------------ methods
+    def _gather_logprobs(self, logits, targets, return_logits):
+        """Split per-position logits into (per-action token log-probs, optional logits)."""
+        scaled = logits.float() / self.temperature
+        logprobs = torch.log_softmax(scaled, dim=-1).gather(-1, targets[:, None]).squeeze(-1).cpu()
+        return logprobs, (scaled.cpu() if return_logits else None)
+
+    def _score_naive(self, prompt_ids, completions, return_logits):
+        rows, spans = [], []  # spans: (state, action, start of completion, length)
+        for b, (ids, actions) in enumerate(zip(prompt_ids, completions)):
+            for k, completion in enumerate(actions):
+                spans.append((b, k, len(ids), len(completion)))
+                rows.append(ids + completion)
+        out_lp = [[None] * len(a) for a in completions]
+        out_lg = [[None] * len(a) for a in completions]
+        for start in range(0, len(rows), self.batch_size):
+            batch_rows = rows[start : start + self.batch_size]
+            length = max(map(len, batch_rows))
+            input_ids = torch.zeros(len(batch_rows), length, dtype=torch.long)
+            mask = torch.zeros(len(batch_rows), length, dtype=torch.long)
+            for i, row in enumerate(batch_rows):
+                input_ids[i, : len(row)] = torch.tensor(row)
+                mask[i, : len(row)] = 1
+            logits = self._call(self.model, input_ids.to(self.device), attention_mask=mask.to(self.device)).logits
+            for i, (b, k, offset, n) in enumerate(spans[start : start + self.batch_size]):
+                targets = input_ids[i, offset : offset + n].to(logits.device)
+                lp, lg = self._gather_logprobs(logits[i, offset - 1 : offset - 1 + n], targets, return_logits)
+                out_lp[b][k], out_lg[b][k] = lp, lg
+        return out_lp, (out_lg if return_logits else [])
+
+    def _run_prompt(self, ids: list[int]):
+        output = self._call(self.model, torch.tensor([ids], device=self.device), use_cache=True)
+        cache = getattr(output, "cache", None) or getattr(output, "past_key_values", None)
+        return output.logits, cache
+
+    def _score_cache_copy(self, prompt_ids, completions, return_logits):
+        out_lp, out_lg = [], []
+        for ids, actions in zip(prompt_ids, completions):
+            logits, cache = self._run_prompt(ids)
+            first = logits[0, -1]
+            cache.batch_repeat_interleave(len(actions))
+            length = max(map(len, actions))
+            input_ids = torch.zeros(len(actions), length, dtype=torch.long)
+            mask = torch.zeros(len(actions), len(ids) + length, dtype=torch.long)
+            mask[:, : len(ids)] = 1
+            for k, completion in enumerate(actions):
+                input_ids[k, : len(completion)] = torch.tensor(completion)
+                mask[k, len(ids) : len(ids) + len(completion)] = 1
+            positions = torch.arange(len(ids), len(ids) + length)[None].expand(len(actions), -1)
+            cont_logits = self._call(
+                self.model,
+                input_ids.to(self.device),
+                attention_mask=mask.to(self.device),
+                position_ids=positions.to(self.device),
+                cache=cache,
+                use_cache=True,
+            ).logits
+            lp_row, lg_row = [], []
+            for k, completion in enumerate(actions):
+                n = len(completion)
+                pred = torch.cat([first[None], cont_logits[k, : n - 1]], dim=0)
+                lp, lg = self._gather_logprobs(pred, torch.tensor(completion, device=pred.device), return_logits)
+                lp_row.append(lp)
+                lg_row.append(lg)
+            out_lp.append(lp_row)
+            out_lg.append(lg_row)
+        return out_lp, (out_lg if return_logits else [])
+
+    def _prefix(self, prompt_ids: list[list[int]]) -> tuple[int, list | None]:
+        """Length and KV tensors of the prefix shared by a batch of prompts.
+
+        The batch's longest common prefix (leaving each prompt at least one token of its own, as
+        its last token's logits predict the first action token) is looked up in the LRU cache.
+        A cached shorter prefix is reused, and extended to the batch's common prefix when that
+        adds at least ``min_extension`` tokens; a single-prompt batch only reuses, never stores,
+        so one-off prompts do not evict the instruction prefix that every step shares.
+        """
+        first = prompt_ids[0]
+        limit = min(map(len, prompt_ids)) - 1
+        common = 0
+        while common < limit and all(ids[common] == first[common] for ids in prompt_ids):
+            common += 1
+        version = (self._weights_version(), self.precision)
+        best_length, best_key = 0, None
+        for key in self._prefix_cache:
+            tokens, key_version = key
+            n = len(tokens)
+            if key_version == version and best_length < n <= common and tuple(first[:n]) == tokens:
+                best_length, best_key = n, key
+        layers = None
+        if best_key is not None:
+            self.stats["prefix_hits"] += 1
+            self._prefix_cache.move_to_end(best_key)
+            layers = self._prefix_cache[best_key]
+        if len(prompt_ids) == 1 or common - best_length < self.min_extension:
+            return best_length, layers
+        self.stats["prefix_misses"] += 1
+        cache = self._expanded_cache(layers, 1) if layers is not None else None
+        output = self._call(
+            self.model,
+            torch.tensor([first[best_length:common]], device=self.device),
+            position_ids=torch.arange(best_length, common, device=self.device)[None],
+            cache=cache,
+            use_cache=True,
+        )
+        cache = getattr(output, "cache", None) or getattr(output, "past_key_values", None)
+        layers = [(layer.keys, layer.values) for layer in cache.layers]
+        self._prefix_cache[(tuple(first[:common]), version)] = layers
+        while len(self._prefix_cache) > self.prefix_cache_size:
+            self._prefix_cache.popitem(last=False)
+        return common, layers
+
+    def _expanded_cache(self, layers, batch: int):
+        from transformers import DynamicCache
+
+        cache = DynamicCache()
+        for index, (keys, values) in enumerate(layers):
+            # expand() shares memory; the forward pass concatenates new keys onto a fresh tensor,
+            # so the stored prefix is never written to.
+            cache.update(keys.expand(batch, -1, -1, -1), values.expand(batch, -1, -1, -1), index)
+        return cache
+
+    def _score_packed(self, prompt_ids, completions, return_logits):
+        shared, prefix_layers = self._prefix(prompt_ids)
+
+        batch = len(prompt_ids)
+        rows, targets, predictors = [], [], []
+        for ids, actions in zip(prompt_ids, completions):
+            suffix = ids[shared:]
+            row = list(suffix)
+            row_targets, row_predictors = [], []
+            for completion in actions:
+                start = len(row)
+                row += completion
+                # token j of the continuation is predicted by the previous token of the row:
+                # the prompt's last token for j = 0, the continuation's own token j-1 after.
+                preds = [len(suffix) - 1] + list(range(start, start + len(completion) - 1))
+                row_targets.append(completion)
+                row_predictors.append(preds)
+            rows.append(row)
+            targets.append(row_targets)
+            predictors.append(row_predictors)
+
+        length = max(map(len, rows))
+        input_ids = torch.zeros(batch, length, dtype=torch.long)
+        positions = torch.zeros(batch, length, dtype=torch.long)
+        allowed = torch.zeros(batch, length, shared + length, dtype=torch.bool)
+        allowed[:, :, :shared] = True
+        causal = torch.ones(length, length, dtype=torch.bool).tril()
+        for b, (ids, actions) in enumerate(zip(prompt_ids, completions)):
+            n_prompt = len(ids) - shared
+            input_ids[b, : len(rows[b])] = torch.tensor(rows[b])
+            positions[b, :n_prompt] = torch.arange(shared, shared + n_prompt)
+            allowed[b, :n_prompt, shared : shared + n_prompt] = causal[:n_prompt, :n_prompt]
+            start = n_prompt
+            for completion in actions:
+                n = len(completion)
+                span = slice(start, start + n)
+                positions[b, span] = torch.arange(shared + n_prompt, shared + n_prompt + n)
+                allowed[b, span, shared : shared + n_prompt] = True
+                allowed[b, span, shared + start : shared + start + n] = causal[:n, :n]
+                start += n
+            # padding queries attend to themselves only, so no softmax row is empty
+            pad = torch.arange(start, length)
+            allowed[b, pad, shared + pad] = True
+        mask = allowed[:, None]
+        if getattr(self.model.config, "_attn_implementation", "sdpa") not in ("sdpa", "flex_attention"):
+            mask = torch.zeros(mask.shape, dtype=torch.float32).masked_fill(~mask, torch.finfo(torch.float32).min)
+        cache = self._expanded_cache(prefix_layers, batch) if prefix_layers is not None else None
+
+        decoder, head = _decoder_and_head(self.model)
+        output = self._call(
+            decoder if decoder is not None else self.model,
+            input_ids.to(self.device),
+            attention_mask=mask.to(self.device),
+            position_ids=positions.to(self.device),
+            cache=cache,
+            use_cache=cache is not None,
+        )
+        if decoder is not None:
+            hidden = output.last_hidden_state
+        else:
+            logits_all = output.logits
+
+        flat_rows, flat_cols = [], []
+        for b in range(batch):
+            for preds in predictors[b]:
+                flat_rows += [b] * len(preds)
+                flat_cols += preds
+        rows_index = torch.tensor(flat_rows, device=self.device)
+        cols_index = torch.tensor(flat_cols, device=self.device)
+        if decoder is not None:
+            logits = head(hidden[rows_index, cols_index])
+        else:
+            logits = logits_all[rows_index, cols_index]
+        flat_targets = torch.tensor([t for row in targets for c in row for t in c], device=logits.device)
+        scaled = logits.float() / self.temperature
+        token_lp = torch.log_softmax(scaled, dim=-1).gather(-1, flat_targets[:, None]).squeeze(-1).cpu()
+        out_lp, out_lg, offset = [], [], 0
+        for b in range(batch):
+            lp_row, lg_row = [], []
+            for completion in targets[b]:
+                n = len(completion)
+                lp_row.append(token_lp[offset : offset + n])
+                if return_logits:
+                    lg_row.append(scaled[offset : offset + n].cpu())
+                offset += n
+            out_lp.append(lp_row)
+            out_lg.append(lg_row)
+        return out_lp, (out_lg if return_logits else [])

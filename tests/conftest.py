@@ -1,0 +1,12 @@
+import os
+
+# Tests never touch the network.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
+
+import torch  # noqa: E402
+
+# Tiny test models run fastest single-threaded, and a second intra-op thread only spins against
+# whatever else shares the 2 cores.
+torch.set_num_threads(1)

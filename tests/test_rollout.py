@@ -1,0 +1,205 @@
+import json
+
+import datasets
+import pytest
+import torch
+
+from ricol_trl.envs import make_env
+from ricol_trl.models import make_tiny_model
+from ricol_trl.prompts import FEEDBACK_HEADER, build_messages
+from ricol_trl.rollout import GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts
+from ricol_trl.trajectories import (
+    FEATURES,
+    SCHEMA_VERSION,
+    TrajectorySchemaError,
+    episodes,
+    load_trajectories,
+    summarize,
+    validate_trajectories,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return make_tiny_model(seed=0)
+
+
+@pytest.fixture(scope="module")
+def babyai_rollout(tiny):
+    model, tokenizer = tiny
+    policy = ScoringPolicy(model, tokenizer, seed=0)
+    return collect_rollouts(policy, "babyai/goto", num_episodes=5, num_envs=3, seed=10, progress=False)
+
+
+def test_rollout_schema_and_episode_structure(babyai_rollout):
+    ds = babyai_rollout
+    validate_trajectories(ds)
+    assert ds.features == FEATURES
+    groups = episodes(ds)
+    assert len(groups) == 5
+    assert sorted(set(ds["seed"])) == [10, 11, 12, 13, 14]
+    for rows in groups.values():
+        steps = [ds[r] for r in rows]
+        assert [s["step"] for s in steps] == list(range(len(steps)))
+        last = steps[-1]
+        assert last["terminated"] or last["truncated"]
+        assert not any(s["terminated"] or s["truncated"] for s in steps[:-1])
+        # consecutive rows chain: this step's next observation is the next step's observation
+        for a, b in zip(steps, steps[1:]):
+            assert a["next_observation"] == b["observation"]
+        # return-to-go is the reward-sum from each step on (gamma = 1)
+        total = 0.0
+        for s in reversed(steps):
+            total += s["reward"]
+            assert s["return_to_go"] == pytest.approx(total, abs=1e-6)
+        assert len({s["episode_success"] for s in steps}) == 1
+        for s in steps:
+            assert s["actions"] == ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
+            assert s["action"] == s["actions"][s["action_index"]]
+            assert sum(torch.tensor(s["action_logprobs"]).exp()) == pytest.approx(1.0, abs=1e-4)
+            state = json.loads(s["env_state"])
+            assert "agent_pos" in state
+            assert s["prompt"][0]["role"] == "system" and s["mission"] in s["prompt"][0]["content"]
+            assert s["observation"] in s["prompt"][-1]["content"]
+
+
+def test_history_window_in_prompts(babyai_rollout):
+    ds = babyai_rollout
+    row = next(r for r in ds if r["step"] == 4)
+    # system + 2 past (user, assistant) pairs + current user message
+    assert [m["role"] for m in row["prompt"]] == ["system", "user", "assistant", "user", "assistant", "user"]
+    previous = [r for r in ds if r["episode_id"] == row["episode_id"] and r["step"] in (2, 3)]
+    assert row["prompt"][2]["content"] == previous[0]["action_played"]
+    assert row["prompt"][4]["content"] == previous[1]["action_played"]
+
+
+def test_summary_matches_rows(babyai_rollout):
+    summary = summarize(babyai_rollout)
+    assert summary["episodes"] == 5
+    lengths = [len(rows) for rows in episodes(babyai_rollout).values()]
+    assert summary["mean_length"] == pytest.approx(sum(lengths) / 5)
+    assert 0.0 <= summary["success_rate"] <= 1.0
+    assert summary["invalid_action_rate"] == 0.0
+
+
+def test_rollouts_are_reproducible(tiny):
+    model, tokenizer = tiny
+    runs = [
+        collect_rollouts(ScoringPolicy(model, tokenizer, seed=7), "keydoor", num_episodes=3, num_envs=2, progress=False)
+        for _ in range(2)
+    ]
+    assert runs[0]["action"] == runs[1]["action"]
+    assert runs[0]["action_logprobs"] == runs[1]["action_logprobs"]
+
+
+def test_greedy_rollout_takes_argmax(tiny):
+    model, tokenizer = tiny
+    ds = collect_rollouts(ScoringPolicy(model, tokenizer), "keydoor", num_episodes=2, num_envs=2, greedy=True, progress=False)
+    for row in ds:
+        lp = row["action_logprobs"]
+        assert row["action_index"] == max(range(len(lp)), key=lp.__getitem__)
+
+
+def test_random_policy_solves_some_keydoor_episodes_and_rewards_match_env():
+    ds = collect_rollouts(RandomPolicy(seed=1), "keydoor", num_episodes=40, num_envs=8, progress=False, env_kwargs={"length": 4})
+    summary = summarize(ds)
+    assert 0.0 < summary["success_rate"] < 1.0
+    for rows in episodes(ds).values():
+        last = ds[rows[-1]]
+        assert last["episode_success"] == (last["reward"] > 0)
+
+
+def test_mixed_env_specs_and_factories(tiny):
+    model, tokenizer = tiny
+    specs = ["keydoor", lambda: make_env("babyai/pickup")]
+    ds = collect_rollouts(ScoringPolicy(model, tokenizer), specs, num_episodes=4, num_envs=4, progress=False,
+                          max_episode_steps=5)
+    env_ids = {r["episode_id"]: r["env_id"] for r in ds}
+    assert sorted(env_ids.values()) == ["babyai/pickup", "babyai/pickup", "keydoor", "keydoor"]
+    for rows in episodes(ds).values():
+        assert len(rows) <= 5
+
+
+def test_feedback_fn_goes_into_prompt(tiny):
+    model, tokenizer = tiny
+    ds = collect_rollouts(
+        ScoringPolicy(model, tokenizer), "keydoor", num_episodes=1, num_envs=1, progress=False,
+        max_episode_steps=3, feedback_fn=lambda ctx: f"step {ctx['step']}: go left",
+    )
+    for row in ds:
+        content = row["prompt"][-1]["content"]
+        assert f"{FEEDBACK_HEADER}\nstep {row['step']}: go left" in content
+        assert content.index("Observation:") < content.index(FEEDBACK_HEADER)
+
+
+def test_generation_policy_free_text(tiny):
+    model, tokenizer = tiny
+    ds = collect_rollouts(GenerationPolicy(model, tokenizer, max_new_tokens=3), "babyai/goto", num_episodes=2,
+                          num_envs=2, progress=False, max_episode_steps=4)
+    validate_trajectories(ds)
+    for row in ds:
+        assert row["action_logprobs"] == []
+        if not row["valid_action"]:
+            assert row["action_played"] == "go forward" and row["action_index"] == -1
+    # an invalid action shows the env's notice in the next observation
+    invalid = [r for r in ds if not r["valid_action"]]
+    if invalid:
+        assert "not a valid action" in invalid[0]["next_observation"]
+
+
+def test_invalid_arguments():
+    with pytest.raises(ValueError, match="num_episodes"):
+        collect_rollouts(RandomPolicy(), "keydoor", num_episodes=0)
+    with pytest.raises(ValueError, match="seeds"):
+        collect_rollouts(RandomPolicy(), "keydoor", num_episodes=2, seeds=[1])
+    with pytest.raises(ValueError, match="unknown environment id"):
+        collect_rollouts(RandomPolicy(), "babyai/gotoo", num_episodes=1, progress=False)
+
+
+def test_progress_bar_counts_episodes(capsys):
+    collect_rollouts(RandomPolicy(), "keydoor", num_episodes=3, num_envs=2, progress=True)
+    err = capsys.readouterr().err
+    assert "episodes" in err and "3/3" in err
+
+
+# ---------------------------------------------------------------- dataset round trip & validation
+
+
+def test_save_load_round_trip(babyai_rollout, tmp_path):
+    path = tmp_path / "trajectories"
+    babyai_rollout.save_to_disk(str(path))
+    loaded = load_trajectories(str(path))
+    assert loaded.to_list() == babyai_rollout.to_list()
+    babyai_rollout.to_parquet(str(tmp_path / "t.parquet"))
+    from_parquet = load_trajectories(str(tmp_path / "t.parquet"))
+    assert from_parquet["action"] == babyai_rollout["action"]
+    assert from_parquet["prompt"] == babyai_rollout["prompt"]
+
+
+def test_validator_rejects_missing_column(babyai_rollout):
+    with pytest.raises(TrajectorySchemaError, match=r"missing column\(s\) \['reward'\]"):
+        validate_trajectories(babyai_rollout.remove_columns("reward"))
+
+
+def test_validator_rejects_mistyped_column(babyai_rollout):
+    broken = babyai_rollout.cast_column("reward", datasets.Value("string"))
+    with pytest.raises(TrajectorySchemaError, match="column 'reward' has type string, expected float32"):
+        validate_trajectories(broken)
+
+
+def test_validator_rejects_newer_schema(babyai_rollout):
+    newer = babyai_rollout.map(lambda r: {"schema_version": SCHEMA_VERSION + 1})
+    with pytest.raises(TrajectorySchemaError, match="newer than this library"):
+        validate_trajectories(newer)
+
+
+def test_validator_rejects_step_gaps(babyai_rollout):
+    gap = babyai_rollout.filter(lambda r: r["step"] != 1)
+    with pytest.raises(TrajectorySchemaError, match="has steps"):
+        validate_trajectories(gap)
+
+
+def test_validator_accepts_extra_columns_and_rejects_non_datasets(babyai_rollout):
+    validate_trajectories(babyai_rollout.add_column("feedback", [""] * len(babyai_rollout)))
+    with pytest.raises(TrajectorySchemaError, match="datasets.Dataset"):
+        validate_trajectories(babyai_rollout.to_list())

@@ -1,0 +1,212 @@
+import math
+
+import pytest
+import torch
+
+from ricol_trl.models import make_tiny_model
+from ricol_trl.prompts import build_messages
+from ricol_trl.scoring import ActionScorer, completion_suffix, encode_prompt
+
+ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
+INSTRUCTION = (
+    "You are an agent in a grid world.\nActions:\n- turn left\n- turn right\n- go forward\n"
+    "- pick up\n- drop\n- toggle\nTips: be quick.\nYour goal: go to the red ball."
+)
+
+
+def make_prompts(n=5, mission_variety=False):
+    prompts = []
+    for i in range(n):
+        instruction = INSTRUCTION.replace("red ball", f"blue key {i}") if mission_variety and i % 2 else INSTRUCTION
+        history = [(f"a wall {j + 1} steps left", ACTIONS[j % 6]) for j in range(i)]
+        prompts.append(build_messages(instruction, f"a wall {i} steps forward\na red ball 1 step left", history))
+    return prompts
+
+
+@pytest.fixture(scope="module", params=["llama", "qwen2"])
+def tiny(request):
+    return make_tiny_model(request.param, seed=3)
+
+
+def naive_reference(model, tokenizer, prompt, action):
+    """Score one action the obvious way: the full sequence, no cache, no batching."""
+    prompt_ids = encode_prompt(tokenizer, prompt)
+    completion = tokenizer(action + completion_suffix(tokenizer), add_special_tokens=False)["input_ids"]
+    ids = torch.tensor([prompt_ids + completion])
+    with torch.no_grad():
+        logits = model(input_ids=ids).logits[0]
+    logprobs = torch.log_softmax(logits.float(), -1)
+    return sum(logprobs[len(prompt_ids) - 1 + j, t].item() for j, t in enumerate(completion))
+
+
+@pytest.mark.parametrize("method", ["packed", "cache_copy", "naive"])
+def test_methods_equal_unbatched_reference(tiny, method):
+    model, tokenizer = tiny
+    prompts = make_prompts(5, mission_variety=True)
+    scores = ActionScorer(model, tokenizer, method=method, batch_size=3, min_extension=1).score(prompts, ACTIONS)
+    for b, prompt in enumerate(prompts):
+        for k, action in enumerate(ACTIONS):
+            assert scores.sequence_logprobs[b, k].item() == pytest.approx(naive_reference(model, tokenizer, prompt, action), abs=1e-5)
+
+
+def test_packed_equals_naive_and_renormalises(tiny):
+    model, tokenizer = tiny
+    prompts = make_prompts(7)
+    packed = ActionScorer(model, tokenizer, method="packed", batch_size=4).score(prompts, ACTIONS)
+    naive = ActionScorer(model, tokenizer, method="naive", batch_size=5).score(prompts, ACTIONS)
+    assert torch.allclose(packed.sequence_logprobs, naive.sequence_logprobs, atol=1e-5)
+    assert torch.allclose(packed.logprobs, naive.logprobs, atol=1e-5)
+    assert torch.allclose(packed.probs.sum(-1), torch.ones(len(prompts)), atol=1e-6)
+    for b in range(len(prompts)):
+        for k in range(len(ACTIONS)):
+            assert torch.allclose(packed.token_logprobs[b][k], naive.token_logprobs[b][k], atol=1e-5)
+            assert packed.token_logprobs[b][k].sum().item() == pytest.approx(packed.sequence_logprobs[b, k].item(), abs=1e-6)
+
+
+def test_prefix_cache_reused_and_invalidated_by_weight_change():
+    model, tokenizer = make_tiny_model(seed=1)
+    scorer = ActionScorer(model, tokenizer, batch_size=8)
+    prompts = make_prompts(4)
+    first = scorer.score(prompts, ACTIONS)
+    assert scorer.stats["prefix_misses"] == 1
+    again = scorer.score(prompts, ACTIONS)
+    assert scorer.stats["prefix_hits"] >= 1 and scorer.stats["prefix_misses"] == 1
+    assert torch.equal(first.logprobs, again.logprobs)
+    # An in-place weight update (what an optimizer step does) must not reuse stale keys/values.
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    updated = scorer.score(prompts, ACTIONS)
+    fresh = ActionScorer(model, tokenizer, method="naive").score(prompts, ACTIONS)
+    assert torch.allclose(updated.sequence_logprobs, fresh.sequence_logprobs, atol=1e-5)
+    assert not torch.allclose(updated.sequence_logprobs, first.sequence_logprobs, atol=1e-3)
+
+
+def test_single_prompt_batches_reuse_but_do_not_store_prefix():
+    model, tokenizer = make_tiny_model(seed=1)
+    scorer = ActionScorer(model, tokenizer, batch_size=1)
+    scorer.score(make_prompts(3), ACTIONS)
+    assert len(scorer._prefix_cache) == 0
+    scorer.batch_size = 8
+    scorer.score(make_prompts(3), ACTIONS)
+    assert len(scorer._prefix_cache) == 1
+    scorer.batch_size = 1
+    scores = scorer.score(make_prompts(2), ACTIONS)
+    assert scorer.stats["prefix_hits"] >= 2 and len(scorer._prefix_cache) == 1
+    reference = ActionScorer(model, tokenizer, method="naive").score(make_prompts(2), ACTIONS)
+    assert torch.allclose(scores.sequence_logprobs, reference.sequence_logprobs, atol=1e-5)
+
+
+def test_temperature_and_per_state_action_sets(tiny):
+    model, tokenizer = tiny
+    prompts = make_prompts(2)
+    sets = [ACTIONS[:2], ACTIONS]
+    hot = ActionScorer(model, tokenizer, temperature=2.0).score(prompts, sets)
+    assert hot.logprobs.shape == (2, 6)
+    assert math.isinf(hot.logprobs[0, 2].item()) and hot.logprobs[0, 2] < 0
+    assert hot.probs[0, :2].sum().item() == pytest.approx(1.0, abs=1e-6)
+    # temperature divides logits: compare the first token of one action by hand
+    prompt_ids = encode_prompt(tokenizer, prompts[1])
+    with torch.no_grad():
+        logits = model(input_ids=torch.tensor([prompt_ids])).logits[0, -1]
+    first_token = hot.completion_ids[1][3][0]
+    expected = torch.log_softmax(logits / 2.0, -1)[first_token].item()
+    assert hot.token_logprobs[1][3][0].item() == pytest.approx(expected, abs=1e-5)
+    naive = ActionScorer(model, tokenizer, temperature=2.0, method="naive").score(prompts, sets)
+    assert torch.allclose(hot.sequence_logprobs[1], naive.sequence_logprobs[1], atol=1e-5)
+
+
+def test_return_logits_match_logprobs(tiny):
+    model, tokenizer = tiny
+    scores = ActionScorer(model, tokenizer).score(make_prompts(2), ACTIONS, return_logits=True)
+    logits = scores.token_logits[1][4]
+    ids = torch.tensor(scores.completion_ids[1][4])
+    recomputed = torch.log_softmax(logits, -1).gather(-1, ids[:, None]).squeeze(-1)
+    assert torch.allclose(recomputed, scores.token_logprobs[1][4], atol=1e-6)
+    assert logits.shape == (len(ids), model.config.vocab_size)
+
+
+def test_completion_ids_end_with_eos(tiny):
+    model, tokenizer = tiny
+    scorer = ActionScorer(model, tokenizer)
+    assert completion_suffix(tokenizer) == "<|im_end|>"
+    assert scorer.completion_ids("drop")[-1] == tokenizer.eos_token_id
+    no_end = ActionScorer(model, tokenizer, include_end=False)
+    assert no_end.completion_ids("drop")[-1] != tokenizer.eos_token_id
+
+
+def test_bf16_close_to_fp32():
+    model, tokenizer = make_tiny_model(seed=2)
+    prompts = make_prompts(3)
+    fp32 = ActionScorer(model, tokenizer).score(prompts, ACTIONS)
+    bf16 = ActionScorer(model, tokenizer, precision="bf16").score(prompts, ACTIONS)
+    assert (fp32.logprobs - bf16.logprobs).abs().max().item() < 0.2
+
+
+def test_eager_attention_gives_same_scores():
+    model, tokenizer = make_tiny_model(seed=4)
+    prompts = make_prompts(3)
+    sdpa = ActionScorer(model, tokenizer).score(prompts, ACTIONS)
+    model.config._attn_implementation = "eager"
+    try:
+        eager = ActionScorer(model, tokenizer).score(prompts, ACTIONS)
+    finally:
+        model.config._attn_implementation = "sdpa"
+    assert torch.allclose(sdpa.sequence_logprobs, eager.sequence_logprobs, atol=1e-5)
+
+
+def test_bad_inputs_raise_clear_errors(tiny):
+    model, tokenizer = tiny
+    with pytest.raises(ValueError, match="method"):
+        ActionScorer(model, tokenizer, method="fast")
+    with pytest.raises(ValueError, match="temperature"):
+        ActionScorer(model, tokenizer, temperature=0)
+    scorer = ActionScorer(model, tokenizer)
+    with pytest.raises(ValueError, match="no prompts"):
+        scorer.score([], ACTIONS)
+    with pytest.raises(ValueError, match="empty"):
+        scorer.score(make_prompts(1), [[]])
+    with pytest.raises(ValueError, match="2 action sets for 1 prompts"):
+        scorer.score(make_prompts(1), [ACTIONS, ACTIONS])
+
+
+def test_tokenizer_without_chat_template_is_a_clear_error():
+    model, tokenizer = make_tiny_model(seed=0)
+    tokenizer.chat_template = None
+    with pytest.raises(ValueError, match="chat template"):
+        ActionScorer(model, tokenizer).score(make_prompts(1), ACTIONS)
+    # rendered strings still work
+    scores = ActionScorer(model, tokenizer).score(["<|im_start|>user\nhi<|im_end|>\n<|im_start|>assistant\n"], ACTIONS)
+    assert scores.logprobs.shape == (1, 6)
+
+
+def test_scoring_a_peft_model_uses_the_adapter():
+    from peft import LoraConfig, get_peft_model
+
+    model, tokenizer = make_tiny_model(seed=5)
+    prompts = make_prompts(3)
+    base = ActionScorer(model, tokenizer).score(prompts, ACTIONS)
+    peft_model = get_peft_model(model, LoraConfig(r=4, target_modules="all-linear", init_lora_weights=False))
+    adapted = ActionScorer(peft_model, tokenizer).score(prompts, ACTIONS)
+    naive = ActionScorer(peft_model, tokenizer, method="naive").score(prompts, ACTIONS)
+    assert torch.allclose(adapted.sequence_logprobs, naive.sequence_logprobs, atol=1e-5)
+    assert not torch.allclose(adapted.sequence_logprobs, base.sequence_logprobs, atol=1e-4)
+    with peft_model.disable_adapter():
+        disabled = ActionScorer(peft_model, tokenizer).score(prompts, ACTIONS)
+    assert torch.allclose(disabled.sequence_logprobs, base.sequence_logprobs, atol=1e-5)
+
+
+def test_one_scorer_follows_adapter_enable_and_disable():
+    from peft import LoraConfig, get_peft_model
+
+    model, tokenizer = make_tiny_model(seed=6)
+    prompts = make_prompts(4)
+    base = ActionScorer(model, tokenizer, method="naive").score(prompts, ACTIONS)
+    peft_model = get_peft_model(model, LoraConfig(r=4, target_modules="all-linear", init_lora_weights=False))
+    scorer = ActionScorer(peft_model, tokenizer)
+    adapted = scorer.score(prompts, ACTIONS)
+    with peft_model.disable_adapter():
+        disabled = scorer.score(prompts, ACTIONS)
+    again = scorer.score(prompts, ACTIONS)
+    assert torch.allclose(disabled.sequence_logprobs, base.sequence_logprobs, atol=1e-5)
+    assert torch.allclose(again.sequence_logprobs, adapted.sequence_logprobs, atol=1e-6)
