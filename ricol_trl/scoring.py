@@ -259,18 +259,22 @@ class ActionScorer:
                 raise ValueError("a prompt encodes to no tokens")
         completions = [[self.completion_ids(a) for a in action_set] for action_set in action_sets]
 
-        token_logprobs: list[list[torch.Tensor]] = []
-        token_logits: list[list[torch.Tensor]] = []
+        token_logprobs: list = [None] * len(prompts)
+        token_logits: list = [None] * len(prompts)
+        # Batches of similar length waste less compute on padding; results go back in input order.
+        order = sorted(range(len(prompts)), key=lambda i: len(prompt_ids[i]) + sum(map(len, completions[i])))
+        run = {"packed": self._score_packed, "cache_copy": self._score_cache_copy, "naive": self._score_naive}[self.method]
         was_training = self.model.training
         self.model.eval()
         try:
             with self._autocast():
-                for start in range(0, len(prompts), self.batch_size):
-                    chunk = slice(start, start + self.batch_size)
-                    run = {"packed": self._score_packed, "cache_copy": self._score_cache_copy, "naive": self._score_naive}
-                    lp, lg = run[self.method](prompt_ids[chunk], completions[chunk], return_logits)
-                    token_logprobs += lp
-                    token_logits += lg
+                for start in range(0, len(order), self.batch_size):
+                    chunk = order[start : start + self.batch_size]
+                    lp, lg = run([prompt_ids[i] for i in chunk], [completions[i] for i in chunk], return_logits)
+                    for j, i in enumerate(chunk):
+                        token_logprobs[i] = lp[j]
+                        if return_logits:
+                            token_logits[i] = lg[j]
         finally:
             self.model.train(was_training)
 

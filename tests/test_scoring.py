@@ -42,7 +42,8 @@ def naive_reference(model, tokenizer, prompt, action):
 @pytest.mark.parametrize("method", ["packed", "cache_copy", "naive"])
 def test_methods_equal_unbatched_reference(tiny, method):
     model, tokenizer = tiny
-    prompts = make_prompts(5, mission_variety=True)
+    # longest first: the scorer sorts by length internally and must return input order
+    prompts = make_prompts(5, mission_variety=True)[::-1]
     scores = ActionScorer(model, tokenizer, method=method, batch_size=3, min_extension=1).score(prompts, ACTIONS)
     for b, prompt in enumerate(prompts):
         for k, action in enumerate(ACTIONS):
