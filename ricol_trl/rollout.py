@@ -224,6 +224,7 @@ def collect_rollouts(
     slots: list[_Slot] = []
     next_episode = 0
     finished = 0
+    total_steps = 0
     rows_out: list[dict] = []
 
     def start(slot_index: int) -> _Slot | None:
@@ -264,6 +265,11 @@ def collect_rollouts(
                 )
                 action_sets.append(list(slot.env.actions or []))
             decisions = policy.act(prompts, action_sets, greedy=greedy)
+            total_steps += len(live)
+            if bar is not None:
+                # episodes finish all at once when they run to the step limit: show steps too
+                bar.set_postfix(steps=total_steps, live=len(live), refresh=False)
+                bar.refresh()
             for i, prompt, action_set, decision in zip(live, prompts, action_sets, decisions):
                 slot = slots[i]
                 text = decision.text

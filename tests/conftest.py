@@ -10,3 +10,6 @@ import torch  # noqa: E402
 # Tiny test models run fastest single-threaded, and a second intra-op thread only spins against
 # whatever else shares the 2 cores.
 torch.set_num_threads(1)
+
+# `fake_hub` fixture: a fake Hugging Face Hub on 127.0.0.1 (see tests/fake_hub.py).
+from fake_hub import fake_hub  # noqa: E402,F401

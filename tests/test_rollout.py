@@ -203,3 +203,13 @@ def test_validator_accepts_extra_columns_and_rejects_non_datasets(babyai_rollout
     validate_trajectories(babyai_rollout.add_column("feedback", [""] * len(babyai_rollout)))
     with pytest.raises(TrajectorySchemaError, match="datasets.Dataset"):
         validate_trajectories(babyai_rollout.to_list())
+
+
+def test_push_to_hub_and_load_back(babyai_rollout, fake_hub):
+    """A trajectory dataset pushed over real HTTP to a local fake Hub loads back validated."""
+    babyai_rollout.push_to_hub("user/goto-trajectories")
+    files = fake_hub.files("user/goto-trajectories", repo_type="dataset")
+    assert any(name.endswith(".parquet") for name in files)
+    assert not fake_hub.unhandled
+    loaded = load_trajectories("user/goto-trajectories")
+    assert loaded.to_list() == babyai_rollout.to_list()
