@@ -29,6 +29,8 @@ __all__ = [
     "DEFAULT_QUESTION",
     "FEEDBACK_HEADER",
     "build_messages",
+    "split_messages",
+    "with_feedback",
 ]
 
 FEEDBACK_POSITIONS = ("after_observation", "before_observation", "system")
@@ -79,3 +81,50 @@ def build_messages(
     parts.append(question)
     messages.append({"role": "user", "content": "\n\n".join(parts)})
     return messages
+
+
+def split_messages(messages: Sequence[dict[str, str]], question: str = DEFAULT_QUESTION):
+    """Recover ``(instruction, observation, history)`` from a prompt made by :func:`build_messages`
+    without feedback. Raises ``ValueError`` for a prompt of another shape."""
+    messages = list(messages)
+    error = ValueError(
+        "this prompt was not built by ricol_trl.prompts.build_messages (without feedback); "
+        "rebuild it with build_messages to insert feedback"
+    )
+    if len(messages) < 2 or len(messages) % 2 or messages[0]["role"] != "system":
+        raise error
+    observation_prefix = "Observation:\n"
+    last = messages[-1]["content"]
+    closing = "\n\n" + question
+    if messages[-1]["role"] != "user" or not last.startswith(observation_prefix) or not last.endswith(closing):
+        raise error
+    observation = last[len(observation_prefix) : -len(closing)]
+    history = []
+    for user, assistant in zip(messages[1:-1:2], messages[2:-1:2]):
+        if user["role"] != "user" or assistant["role"] != "assistant" or not user["content"].startswith(observation_prefix):
+            raise error
+        history.append((user["content"][len(observation_prefix) :], assistant["content"]))
+    return messages[0]["content"], observation, history
+
+
+def with_feedback(
+    messages: Sequence[dict[str, str]],
+    feedback: str | None,
+    feedback_position: str = "after_observation",
+    question: str = DEFAULT_QUESTION,
+) -> list[dict[str, str]]:
+    """The same prompt with ``feedback`` inserted at ``feedback_position`` (pi' of RICL).
+
+    ``messages`` must come from :func:`build_messages` without feedback (the rollout's ``prompt``
+    column); the result differs from it only by the inserted feedback block, which is checked.
+    ``feedback=None`` (or empty) returns the prompt unchanged.
+    """
+    instruction, observation, history = split_messages(messages, question)
+    if FEEDBACK_HEADER in observation or FEEDBACK_HEADER in instruction:
+        raise ValueError("this prompt already holds feedback; pass the plain prompt built by build_messages")
+    plain = build_messages(instruction, observation, history, len(history), question=question)
+    if plain != list(messages):
+        raise ValueError("prompt does not round-trip through build_messages; cannot insert feedback safely")
+    if not feedback:
+        return plain
+    return build_messages(instruction, observation, history, len(history), feedback, feedback_position, question)

@@ -231,7 +231,7 @@ class ActionScorer:
         self,
         prompts: Sequence,
         actions: Sequence[str] | Sequence[Sequence[str]],
-        return_logits: bool = False,
+        return_logits: bool | Sequence[int] = False,
     ) -> ActionScores:
         """Score every action of each prompt.
 
@@ -239,11 +239,19 @@ class ActionScorer:
             prompts: B prompts, each chat messages, a rendered string, or token ids.
             actions: one action set for all prompts (a list of strings) or one per prompt.
             return_logits: also return the logits predicting each action token (for the
-                per-token KL of RICL's token-level advantages).
+                per-token KL of RICL's token-level advantages). ``True`` keeps them for every
+                action; a sequence of one action index per prompt keeps only that action's
+                (``None`` elsewhere), which bounds memory when only the taken action matters.
         """
         prompts = list(prompts)
         if not prompts:
             raise ValueError("no prompts to score")
+        keep_only = None
+        if not isinstance(return_logits, bool):
+            keep_only = [int(k) for k in return_logits]
+            if len(keep_only) != len(prompts):
+                raise ValueError(f"return_logits has {len(keep_only)} action indices for {len(prompts)} prompts")
+            return_logits = True
         if actions and isinstance(actions[0], str):
             action_sets = [list(actions)] * len(prompts)
         else:
@@ -275,6 +283,8 @@ class ActionScorer:
                         token_logprobs[i] = lp[j]
                         if return_logits:
                             token_logits[i] = lg[j]
+                            if keep_only is not None:
+                                token_logits[i] = [x if k == keep_only[i] else None for k, x in enumerate(lg[j])]
         finally:
             self.model.train(was_training)
 

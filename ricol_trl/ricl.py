@@ -1,0 +1,197 @@
+"""RICL over a trajectory dataset: score every state again with its feedback, then estimate
+advantages.
+
+Two steps, each adding documented columns to the ``datasets.Dataset`` (so every stage can be
+saved, inspected and reloaded):
+
+1. :func:`score_with_feedback` -- after :func:`ricol_trl.reflectors.reflect_dataset` has added a
+   ``feedback`` column (a list of S feedback samples per step, ``""`` for none), score each state
+   without feedback (pi) and with each sample inserted in its prompt (pi'), with the same scorer.
+   Adds:
+
+   =====================  ======================  =============================================
+   column                 type                    meaning
+   =====================  ======================  =============================================
+   logprobs_base          list[float32] [K]       log pi(a|x) over the action set
+   logprobs_icl           list[list[float32]]     log pi'(a|x+f_s) per sample s ([S][K]); equal
+                                                  to ``logprobs_base`` for an empty sample
+   completion_ids         list[int32]             tokens of the taken action (+ end of turn)
+   token_logprobs_base    list[float32]           log p(y_i | x, y_<i) of the taken action
+   token_delta            list[list[float32]]     per sample: log p'(y_i) - log p(y_i)
+   token_log_z            list[list[float32]]     per sample: KL(p(.|x,y_<i) || p'(.|x+f,y_<i))
+                                                  over the whole vocabulary
+   =====================  ======================  =============================================
+
+   Steps whose every sample is empty get pi' = pi, hence zero advantage (DESIGN.md).
+
+2. :func:`add_advantages` -- the estimators of :mod:`ricol_trl.advantages` applied per row:
+   ``advantages`` ([K], averaged over samples), ``log_z``, ``advantage`` (of the taken action) and
+   ``token_advantages`` (``beta * (delta + log_z)`` averaged over samples) for ``"ricl"``; the
+   Monte-Carlo and RWR baselines fill ``advantage`` from the returns.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import datasets
+import torch
+
+from .advantages import monte_carlo_advantages, ricl_advantages, rwr_weights, token_ricl_advantages
+from .prompts import with_feedback
+from .scoring import ActionScorer
+
+__all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS"]
+
+ESTIMATORS = ("ricl", "monte_carlo", "rwr")
+
+
+def score_with_feedback(
+    dataset: datasets.Dataset,
+    scorer: ActionScorer,
+    feedback_column: str = "feedback",
+    feedback_position: str = "after_observation",
+    token_level: bool = True,
+    chunk_size: int = 64,
+    progress: bool = True,
+) -> datasets.Dataset:
+    """Add pi and pi' log-probabilities (per action and per token) to ``dataset``.
+
+    Args:
+        dataset: trajectory rows with a ``feedback`` column (list of strings per row).
+        scorer: the :class:`~ricol_trl.scoring.ActionScorer` of the current policy; the same
+            scorer scores both prompts so pi and pi' differ only by the feedback text.
+        feedback_column: the column holding the feedback samples.
+        feedback_position: where feedback goes in the prompt (see :mod:`ricol_trl.prompts`).
+        token_level: also compute the taken action's per-token delta and exact KL (needs the
+            logits of that action's tokens; the other actions' logits are dropped at once).
+        chunk_size: rows scored per call (bounds memory).
+        progress: show a progress bar over rows.
+    """
+    for column in ("prompt", "actions", "action_index", feedback_column):
+        if column not in dataset.column_names:
+            raise ValueError(f"score_with_feedback needs the column {column!r}; run the reflector first" if column == feedback_column else f"dataset has no column {column!r}")
+    prompts = dataset["prompt"]
+    action_sets = dataset["actions"]
+    taken = dataset["action_index"]
+    feedbacks = dataset[feedback_column]
+    if any(not actions for actions in action_sets):
+        raise ValueError("score_with_feedback needs a finite action set on every row (free-text rows have none)")
+
+    columns: dict[str, list] = {name: [] for name in (
+        "logprobs_base", "logprobs_icl", "completion_ids", "token_logprobs_base", "token_delta", "token_log_z")}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(dataset), desc="scoring with feedback", unit="step")
+    try:
+        for start in range(0, len(dataset), chunk_size):
+            rows = range(start, min(start + chunk_size, len(dataset)))
+            # the taken action (or action 0 for an unmatched free-text answer) carries token terms
+            keep = [max(taken[i], 0) for i in rows]
+            base = scorer.score([prompts[i] for i in rows], [action_sets[i] for i in rows],
+                                return_logits=keep if token_level else False)
+            items = [(j, s, text) for j, i in enumerate(rows) for s, text in enumerate(feedbacks[i]) if text]
+            icl = None
+            if items:
+                icl = scorer.score(
+                    [with_feedback(prompts[rows[j]], text, feedback_position) for j, _, text in items],
+                    [action_sets[rows[j]] for j, _, _ in items],
+                    return_logits=[keep[j] for j, _, _ in items] if token_level else False,
+                )
+            by_row: dict[int, list[tuple[int, int]]] = {}
+            for n, (j, s, _) in enumerate(items):
+                by_row.setdefault(j, []).append((s, n))
+            for j, i in enumerate(rows):
+                k = keep[j]
+                width = len(action_sets[i])
+                base_lp = base.logprobs[j, :width]
+                samples = max(len(feedbacks[i]), 1)
+                icl_lp = [base_lp] * samples
+                n_tokens = len(base.completion_ids[j][k])
+                deltas = [torch.zeros(n_tokens)] * samples
+                log_zs = [torch.zeros(n_tokens)] * samples
+                for s, n in by_row.get(j, []):
+                    icl_lp[s] = icl.logprobs[n, :width]
+                    if token_level:
+                        _, delta, log_z = token_ricl_advantages(
+                            base.token_logits[j][k], icl.token_logits[n][k], torch.tensor(base.completion_ids[j][k])
+                        )
+                        deltas[s], log_zs[s] = delta, log_z
+                columns["logprobs_base"].append(base_lp.tolist())
+                columns["logprobs_icl"].append([lp.tolist() for lp in icl_lp])
+                columns["completion_ids"].append(base.completion_ids[j][k])
+                columns["token_logprobs_base"].append(base.token_logprobs[j][k].tolist())
+                columns["token_delta"].append([d.tolist() for d in deltas] if token_level else [])
+                columns["token_log_z"].append([z.tolist() for z in log_zs] if token_level else [])
+            if bar is not None:
+                bar.update(len(rows))
+    finally:
+        if bar is not None:
+            bar.close()
+    for name, values in columns.items():
+        if name in dataset.column_names:
+            dataset = dataset.remove_columns(name)
+        dataset = dataset.add_column(name, values)
+    return dataset
+
+
+def add_advantages(
+    dataset: datasets.Dataset,
+    estimator: str = "ricl",
+    beta: float = 1.0,
+    baseline: str | None = "batch",
+) -> datasets.Dataset:
+    """Add advantage columns with one of :data:`ESTIMATORS`.
+
+    * ``"ricl"`` (needs :func:`score_with_feedback`'s columns): per row
+      ``advantages`` = beta (rho + log Z) over the action set averaged over feedback samples,
+      ``log_z`` (averaged), ``advantage`` (the taken action's entry), ``token_advantages``
+      = beta (delta_i + log Z_i) averaged over samples.
+    * ``"monte_carlo"``: ``advantage`` = return-to-go minus a baseline (``"batch"`` mean or the
+      mean over rows of the same ``observation`` text, ``"state"``; ``None`` for none).
+    * ``"rwr"``: ``advantage`` = the reward-weighted-regression weight exp(G / beta), normalised
+      to mean 1 (a weight, not an advantage; stored in the same column for the trainer).
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if not beta > 0:
+        raise ValueError(f"beta must be > 0, got {beta}")
+    if estimator == "monte_carlo":
+        state_ids = dataset["observation"] if baseline == "state" else None
+        values = monte_carlo_advantages(dataset["return_to_go"], baseline=baseline, state_ids=state_ids)
+        return _replace(dataset, {"advantage": values.tolist()})
+    if estimator == "rwr":
+        return _replace(dataset, {"advantage": rwr_weights(dataset["return_to_go"], beta=beta).tolist()})
+
+    for column in ("logprobs_base", "logprobs_icl"):
+        if column not in dataset.column_names:
+            raise ValueError(f"the 'ricl' estimator needs the column {column!r}: run score_with_feedback first")
+    advantages, log_zs, taken_values, token_values = [], [], [], []
+    for base, icl, index, deltas, token_log_z in zip(
+        dataset["logprobs_base"], dataset["logprobs_icl"], dataset["action_index"],
+        dataset["token_delta"] if "token_delta" in dataset.column_names else [None] * len(dataset),
+        dataset["token_log_z"] if "token_log_z" in dataset.column_names else [None] * len(dataset),
+    ):
+        base_t = torch.tensor([base])                    # [1, K]
+        icl_t = torch.tensor(icl)[:, None, :]            # [S, 1, K]
+        a, log_z = ricl_advantages(base_t, icl_t, beta=beta)
+        advantages.append(a[0].tolist())
+        log_zs.append(float(log_z[0]))
+        taken_values.append(float(a[0, index]) if index >= 0 else 0.0)
+        if deltas:
+            token_a = beta * (torch.tensor(deltas) + torch.tensor(token_log_z))  # [S, T]
+            token_values.append(token_a.mean(0).tolist())
+        else:
+            token_values.append([])
+    return _replace(dataset, {"advantages": advantages, "log_z": log_zs, "advantage": taken_values,
+                              "token_advantages": token_values})
+
+
+def _replace(dataset: datasets.Dataset, columns: dict[str, Sequence]) -> datasets.Dataset:
+    for name, values in columns.items():
+        if name in dataset.column_names:
+            dataset = dataset.remove_columns(name)
+        dataset = dataset.add_column(name, list(values))
+    return dataset
