@@ -1,0 +1,125 @@
+"""Adapter: the BabaIsAI planning expert (:mod:`ricol_trl.envs.babaisai.expert`) as a reflector."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from .base import HindsightView, Reflection, Reflector, _action_of
+
+__all__ = ["BabaIsAIReflector"]
+
+
+class BabaIsAIReflector(Reflector):
+    """Scripted hindsight feedback for BabaIsAI, wrapping
+    :class:`ricol_trl.envs.babaisai.expert.BabaIsAIHindsightReflector` (imported on first use).
+
+    Args:
+        expert: an expert instance to wrap (default: a new one built with ``expert_kwargs``).
+        **expert_kwargs: passed to the expert's constructor (e.g. ``max_nodes``).
+
+    The feedback is the expert's ``feedback_for_state(state, action_taken)`` on the row's
+    ``env_state``: whether the action was on a shortest winning path and, if not, which action
+    leads toward a win and why (the rules the plan makes or breaks and the WIN object it reaches).
+    ``recommended_action`` is the action taken when it starts a shortest win, else the first action
+    of the expert's plan; ``optimal_actions`` are the plan's optimal first actions. No feedback when
+    the expert finds no win within its budget.
+    """
+
+    name = "babaisai-hindsight"
+    deterministic = True
+    version = 1
+
+    def __init__(self, expert: Any = None, **expert_kwargs: Any):
+        self._expert = expert
+        self._expert_kwargs = expert_kwargs
+
+    @property
+    def expert(self):
+        """The wrapped expert (built on first use)."""
+        if self._expert is None:
+            from ..envs.babaisai.expert import BabaIsAIHindsightReflector
+
+            self._expert = BabaIsAIHindsightReflector(**self._expert_kwargs)
+        return self._expert
+
+    def fingerprint(self) -> str:
+        """Name, wording version and settings."""
+        config = {k: v for k, v in vars(self.expert).items() if isinstance(v, (int, float, str, bool)) and not k.startswith("_")}
+        return json.dumps({"name": self.name, "version": self.version, "expert": config}, sort_keys=True, default=str)
+
+    def step_input(self, view: HindsightView) -> str:
+        """What the expert reads: the state at step t and the action taken there."""
+        return json.dumps([view.row.get("env_state", ""), _action_of(view.row)])
+
+    @staticmethod
+    def _state(row: dict[str, Any]) -> dict[str, Any] | None:
+        text = row.get("env_state") or ""
+        if not text:
+            return None
+        return json.loads(text) if isinstance(text, str) else dict(text)
+
+    def _plan(self, state: dict[str, Any]) -> tuple[list[str] | None, list[str] | None]:
+        """(a winning plan or None, the optimal first actions or None)."""
+        result = self.expert.search(state)
+        actions = getattr(result, "actions", None)
+        if actions:
+            first = list(getattr(result, "first_actions", None) or [actions[0]])
+            return list(actions), first
+        route = getattr(result, "unproven_actions", None)
+        return (list(route) if route else None), None
+
+    @staticmethod
+    def _recommend(taken: str, plan: list[str], optimal: list[str] | None) -> str:
+        return taken if optimal and taken in optimal else plan[0]
+
+    def feedback_for(self, row: dict[str, Any], recommended_action: str) -> str:
+        """Feedback for the row's state recommending ``recommended_action``: the expert's own text
+        when it is the expert's recommendation, else the same phrasing built around a winning plan
+        that starts with ``recommended_action`` (for :class:`~ricol_trl.reflectors.NoisyReflector`)."""
+        state = self._state(row)
+        taken = _action_of(row).strip().lower()
+        plan, optimal = self._plan(state)
+        if plan and recommended_action == self._recommend(taken, plan, optimal):
+            text = self.expert.feedback_for_state(state, taken)
+            if text:
+                return text
+        why = ""
+        try:
+            from ..envs.babaisai import BabaIsAIGame, explain_plan, search
+
+            game = BabaIsAIGame.from_state(state)
+            child = game.copy()
+            child.step(recommended_action)
+            rest = search(child, max_nodes=getattr(self.expert, "max_nodes", 100_000)).actions
+            if rest is not None and recommended_action != "idle":
+                why = ": " + explain_plan(game, [recommended_action] + list(rest))
+        except Exception:  # noqa: BLE001 - the explanation is optional
+            why = ""
+        if recommended_action == taken:
+            return f"Good move: '{taken}' is on a shortest path to a win{why}."
+        return f"'{taken}' is not on a shortest path to a win. Instead, '{recommended_action}' leads toward a win{why}."
+
+    def reflect_row(self, row: dict[str, Any]) -> Reflection:
+        """The reflection for one row."""
+        state = self._state(row)
+        if state is None:
+            return Reflection(feedback=None, raw=json.dumps({"error": "no env_state"}))
+        taken = _action_of(row).strip().lower()
+        try:
+            plan, optimal = self._plan(state)
+            feedback = self.expert.feedback_for_state(state, taken)
+        except (KeyError, TypeError, ValueError) as error:
+            return Reflection(feedback=None, error=f"unreadable env_state: {error}")
+        raw = json.dumps({"plan": plan, "optimal_actions": optimal})
+        if plan is None or feedback is None:
+            return Reflection(feedback=None, raw=raw)
+        recommended = self._recommend(taken, plan, optimal)
+        return Reflection(feedback=feedback, raw=raw, recommended_action=recommended, optimal_actions=optimal)
+
+    def reflect_views(self, views: list[HindsightView], sample: int = 0) -> list[Reflection]:
+        """:meth:`reflect_row` of every view's step (the expert needs only step t)."""
+        return [self.reflect_row(view.row) for view in views]
+
+    def __repr__(self) -> str:
+        return "BabaIsAIReflector()"
