@@ -64,13 +64,17 @@ def floor_forward(scorer: ActionScorer, prompts) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="default")
-    parser.add_argument("--states", type=int, default=16, help="BabyAI states scored per round")
+    parser.add_argument("--states", type=int, default=12, help="BabyAI states scored per round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
-    parser.add_argument("--rollout-episodes", type=int, default=8)
+    parser.add_argument("--rollout-episodes", type=int, default=4)
+    parser.add_argument("--rollout-steps", type=int, default=16, help="step cap per rollout episode")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--output", default="docs/benchmarks/scoring.json")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     model, tokenizer = load_model(None if args.model == "default" else args.model)
     # Real states: a random-policy rollout of BabyAI goto (diverse observations and histories).
@@ -105,7 +109,7 @@ def main() -> None:
     def rollout_rate(policy) -> tuple[float, int]:
         start = time.perf_counter()
         ds = collect_rollouts(policy, "babyai/goto", num_episodes=args.rollout_episodes, num_envs=args.rollout_episodes,
-                              seed=200, greedy=True, progress=False)
+                              seed=200, greedy=True, progress=False, max_episode_steps=args.rollout_steps)
         return len(ds) / (time.perf_counter() - start), len(ds)
 
     policy_rate, policy_steps = rollout_rate(ScoringPolicy(scorers["packed"]))

@@ -12,13 +12,22 @@ import difflib
 import importlib
 from typing import Any, Callable
 
-from .base import GymnasiumTextEnv, TextEnv, invalid_action_notice, is_text_env, parse_action, validate_action_set
+from .base import (
+    GymnasiumTextEnv,
+    TextEnv,
+    invalid_action_notice,
+    is_text_env,
+    parse_action,
+    resolve_action,
+    validate_action_set,
+)
 
 __all__ = [
     "TextEnv",
     "GymnasiumTextEnv",
     "is_text_env",
     "parse_action",
+    "resolve_action",
     "validate_action_set",
     "invalid_action_notice",
     "make_env",

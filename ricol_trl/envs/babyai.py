@@ -44,7 +44,7 @@ from minigrid.envs.babyai.core.verifier import (
     SeqInstr,
 )
 
-from .base import TextEnv, invalid_action_notice, parse_action
+from .base import TextEnv, invalid_action_notice, resolve_action
 from .gym_registration import register_gymnasium
 
 __all__ = [
@@ -543,10 +543,7 @@ class BabyAITextEnv(TextEnv):
             raise RuntimeError("call reset() before step()")
         if self._over:
             raise RuntimeError("the episode is over; call reset()")
-        index = parse_action(action, self.actions)
-        valid = index is not None
-        if not valid:
-            index = self.actions.index(self.fallback_action)
+        index, valid = resolve_action(action, self.actions, self.fallback_action)
         with contextlib.redirect_stdout(_SILENT()):
             obs, reward, terminated, truncated, _ = self._level.step(index)
         self._success = bool(terminated and reward > 0)

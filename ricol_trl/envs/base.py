@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-__all__ = ["TextEnv", "GymnasiumTextEnv", "is_text_env"]
+__all__ = ["TextEnv", "GymnasiumTextEnv", "is_text_env", "parse_action", "resolve_action", "validate_action_set", "invalid_action_notice"]
 
 
 class TextEnv:
@@ -133,12 +133,7 @@ class GymnasiumTextEnv(TextEnv):
         return self._observation_to_text(observation, self.env), dict(info)
 
     def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        index = parse_action(action, self.actions)
-        valid = index is not None
-        if not valid:
-            if self.fallback_action is None:
-                raise ValueError(f"{action!r} is not one of the actions {self.actions}")
-            index = self.actions.index(self.fallback_action)
+        index, valid = resolve_action(action, self.actions, self.fallback_action)
         observation, reward, terminated, truncated, info = self.env.step(index)
         text = self._observation_to_text(observation, self.env)
         if not valid:
@@ -172,6 +167,19 @@ def validate_action_set(actions: list[str]) -> None:
 
 def _normalise(text: str) -> str:
     return " ".join(text.strip().lower().strip(".,;:!?\"'`").split())
+
+
+def resolve_action(text: str, actions: list[str], fallback: str | None) -> tuple[int, bool]:
+    """``(index to play, whether text was valid)``: the action ``text`` names, else ``fallback``.
+
+    Raises ``ValueError`` for invalid text when ``fallback`` is ``None``.
+    """
+    index = parse_action(text, actions)
+    if index is not None:
+        return index, True
+    if fallback is None:
+        raise ValueError(f"{text!r} is not one of the actions {actions}")
+    return actions.index(fallback), False
 
 
 def parse_action(text: str, actions: list[str]) -> int | None:

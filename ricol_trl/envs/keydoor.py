@@ -34,7 +34,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .base import TextEnv, invalid_action_notice, parse_action
+from .base import TextEnv, invalid_action_notice, resolve_action
 
 __all__ = [
     "ENV_IDS",
@@ -331,12 +331,7 @@ class KeyDoorEnv(TextEnv):
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the episode is over; call reset() to start a new one")
-        index = parse_action(action, self.actions)
-        valid = index is not None
-        if not valid:
-            if self.fallback_action is None:
-                raise ValueError(f"{action!r} is not one of the actions {self.actions}")
-            index = self.actions.index(self.fallback_action)
+        index, valid = resolve_action(action, self.actions, self.fallback_action)
         self.pos, self.has_key, success, event = transition(
             self.pos, self.has_key, index, length=self.length, pickup_action=self.pickup_action
         )

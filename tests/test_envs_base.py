@@ -1,0 +1,113 @@
+import gymnasium
+import pytest
+
+from ricol_trl.envs import (
+    GymnasiumTextEnv,
+    is_text_env,
+    list_envs,
+    make_env,
+    parse_action,
+    register_env,
+    resolve_action,
+    validate_action_set,
+)
+
+LAKE_ACTIONS = ["go left", "go down", "go right", "go up"]
+
+
+def lake(fallback="go down"):
+    return GymnasiumTextEnv(
+        gymnasium.make("FrozenLake-v1", is_slippery=False),
+        actions=LAKE_ACTIONS,
+        observation_to_text=lambda obs, env: f"You are on tile {obs} of 16.",
+        mission=lambda obs, env: f"reach tile 15 from tile {obs}",
+        fallback_action=fallback,
+        env_id="lake",
+    )
+
+
+def test_gymnasium_adapter_plays_an_episode_to_the_goal():
+    env = lake()
+    assert is_text_env(env)
+    observation, info = env.reset(seed=0)
+    assert observation == "You are on tile 0 of 16." and env.mission == "reach tile 15 from tile 0"
+    total = 0.0
+    for action in ["go right", "go right", "go down", "go down", "go down", "go right"]:
+        observation, reward, terminated, truncated, info = env.step(action)
+        total += reward
+        assert info["valid_action"] and info["action_played"] == action
+    assert terminated and total == 1.0 and observation == "You are on tile 15 of 16."
+    assert "go left" in env.instruction and "reach tile 15" in env.instruction
+
+
+def test_gymnasium_adapter_invalid_text_plays_fallback_with_notice():
+    env = lake()
+    env.reset(seed=0)
+    observation, _, _, _, info = env.step("jump over the lake")
+    assert not info["valid_action"] and info["action_played"] == "go down"
+    first, rest = observation.split("\n", 1)
+    assert "'jump over the lake' is not a valid action" in first and "'go down' was played" in first
+    assert rest == "You are on tile 4 of 16."
+    strict = lake(fallback=None)
+    strict.reset(seed=0)
+    with pytest.raises(ValueError, match="not one of the actions"):
+        strict.step("jump")
+
+
+def test_gymnasium_adapter_argument_errors():
+    with pytest.raises(ValueError, match="4 action names|3 action names"):
+        GymnasiumTextEnv(gymnasium.make("FrozenLake-v1"), LAKE_ACTIONS[:3], lambda o, e: str(o))
+    with pytest.raises(ValueError, match="fallback_action"):
+        GymnasiumTextEnv(gymnasium.make("FrozenLake-v1"), LAKE_ACTIONS, lambda o, e: str(o), fallback_action="fly")
+    with pytest.raises(TypeError, match="Discrete"):
+        GymnasiumTextEnv(gymnasium.make("Pendulum-v1"), LAKE_ACTIONS, lambda o, e: str(o))
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("turn left", 0),
+        ("  Turn Left. ", 0),
+        ("I will go forward now", 2),
+        ("pick up the key, then turn right", 3),  # the first action named wins
+        ("toggle", 5),
+        ("fly", None),
+        ("", None),
+    ],
+)
+def test_parse_action(text, expected):
+    actions = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
+    assert parse_action(text, actions) == expected
+
+
+def test_resolve_action_and_action_set_validation():
+    assert resolve_action("drop", ["drop", "toggle"], None) == (0, True)
+    assert resolve_action("??", ["drop", "toggle"], "toggle") == (1, False)
+    with pytest.raises(ValueError, match="empty"):
+        validate_action_set([])
+    with pytest.raises(ValueError, match="non-empty strings"):
+        validate_action_set(["go", " "])
+    with pytest.raises(ValueError, match="duplicate"):
+        validate_action_set(["go", "Go."])
+
+
+def test_registry_custom_env_and_unknown_ids():
+    register_env("test/lake", lambda **kw: lake(**kw))
+    assert "test/lake" in list_envs()
+    assert make_env("test/lake").env_id == "lake"
+    with pytest.raises(ValueError, match="babyai/goto"):
+        make_env("babyai/gotoo")
+    with pytest.raises(ValueError, match="unknown environment id"):
+        make_env("nothing-like-it")
+    assert {"babyai/goto", "keydoor", "babaisai/goto_win"} <= set(list_envs())
+
+
+def test_gymnasium_view_of_a_text_env():
+    import ricol_trl.envs.keydoor  # noqa: F401  (registers its Gymnasium id)
+
+    env = gymnasium.make("ricol_trl/KeyDoor-Text-v0")
+    observation, info = env.reset(seed=0)
+    assert isinstance(observation, str) and info["mission"] and info["instruction"]
+    observation, reward, terminated, truncated, info = env.step(0)  # index into the action set
+    assert info["action_played"] == "go left"
+    assert env.action_space.n == 2
