@@ -26,7 +26,7 @@ import torch
 
 from .envs import make_env, parse_action
 from .prompts import build_messages
-from .scoring import ActionScorer
+from .scoring import ActionScorer, encode_left_padded
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
 __all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "collect_rollouts", "RandomPolicy"]
@@ -116,12 +116,7 @@ class GenerationPolicy:
     @torch.no_grad()
     def act(self, prompts, action_sets, greedy: bool = False) -> list[Decision]:
         texts = [self.tokenizer.apply_chat_template(p, tokenize=False, add_generation_prompt=True) for p in prompts]
-        side = self.tokenizer.padding_side
-        self.tokenizer.padding_side = "left"
-        try:
-            batch = self.tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False)
-        finally:
-            self.tokenizer.padding_side = side
+        batch = encode_left_padded(self.tokenizer, texts)
         device = next(self.model.parameters()).device
         if self.seed is not None and not greedy:
             torch.manual_seed(self.seed)

@@ -35,7 +35,7 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["ActionScores", "ActionScorer", "encode_prompt", "completion_suffix", "SCORING_METHODS"]
+__all__ = ["ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS"]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
 _MARK = "\u2063ACTION\u2063"
@@ -85,6 +85,17 @@ def encode_prompt(tokenizer, prompt: Sequence[dict] | str | Sequence[int]) -> li
         text = tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
         return tokenizer(text, add_special_tokens=False)["input_ids"]
     return [int(t) for t in prompt]
+
+
+def encode_left_padded(tokenizer, texts: Sequence[str]) -> dict[str, torch.Tensor]:
+    """Tokenise rendered prompts as one left-padded batch (what ``generate`` needs), leaving the
+    tokenizer's own ``padding_side`` as it was."""
+    side = tokenizer.padding_side
+    tokenizer.padding_side = "left"
+    try:
+        return dict(tokenizer(list(texts), return_tensors="pt", padding=True, add_special_tokens=False))
+    finally:
+        tokenizer.padding_side = side
 
 
 def completion_suffix(tokenizer) -> str:

@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 
+from ..scoring import encode_left_padded
 from .prompting import DEFAULT_MAX_FEEDBACK_CHARS, DEFAULT_TEMPLATE, PromptedReflector, PromptTemplate
 
 __all__ = ["HFReflector"]
@@ -162,12 +163,7 @@ class HFReflector(PromptedReflector):
         return answers
 
     def _generate(self, texts, budget, sample, batch_index, device, pad_id) -> list[str]:
-        side = self.tokenizer.padding_side
-        self.tokenizer.padding_side = "left"
-        try:
-            batch = self.tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False)
-        finally:
-            self.tokenizer.padding_side = side
+        batch = encode_left_padded(self.tokenizer, texts)
         batch = {k: v.to(device) for k, v in batch.items()}
         sampling = self.temperature > 0
         kwargs = dict(max_new_tokens=int(budget), do_sample=sampling, pad_token_id=pad_id)
