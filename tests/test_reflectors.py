@@ -396,7 +396,8 @@ def _client(server, **kwargs):
 
 
 def test_openai_success_auth_and_concurrency(fake_openai):
-    fake_openai.delay = 0.05
+    # long enough that two workers overlap even on a loaded machine
+    fake_openai.delay = 0.3
     client = _client(fake_openai, max_concurrency=2)
     out = client.reflect([_rows(n=3), _rows("e1", n=3)])
     assert [r.feedback for r in out[0]] == [f"at step {t}, go left." for t in range(3)]
