@@ -336,6 +336,7 @@ class FakeOpenAI:
                     attempt = fake.attempts[prompt]
                     fake.in_flight += 1
                     fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
+                done = False
                 try:
                     time.sleep(fake.delay)
                     if fake.mode == "slow":
@@ -358,13 +359,19 @@ class FakeOpenAI:
                         self.send_response(200)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(payload)))
+                    # Leave the in-flight count before answering: once the client has the answer
+                    # it may send its next request before this thread gets the lock back.
+                    with fake.lock:
+                        fake.in_flight -= 1
+                    done = True
                     self.end_headers()
                     self.wfile.write(payload)
                 except (BrokenPipeError, ConnectionResetError):
                     pass
                 finally:
-                    with fake.lock:
-                        fake.in_flight -= 1
+                    if not done:
+                        with fake.lock:
+                            fake.in_flight -= 1
 
         self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.server.daemon_threads = True
@@ -502,7 +509,7 @@ def _row(state, action):
 
 
 def test_babyai_feedback_wording_on_hand_built_states():
-    reflector = BabyAIHindsightReflector()
+    reflector = BabyAIHindsightReflector(style="recommend")
     goto = dict(role="goto", type="key", color="green")
     # agent at (1, 2) facing east; the key two cells ahead at (3, 2)
     state = _state(objects=[("key", "green", (3, 2), 0)], targets=[goto])
@@ -577,7 +584,8 @@ def _replay_check(reflector, env_id, seed, prefix_actions):
 @pytest.mark.parametrize("task", ["goto", "pickup"])
 def test_babyai_recommendations_follow_shortest_paths(task):
     ds = collect_rollouts(RandomPolicy(7), f"babyai/{task}", num_episodes=2, num_envs=2, progress=False, max_episode_steps=24)
-    reflector = BabyAIHindsightReflector()
+    reflector = BabyAIHindsightReflector(style="recommend")
+    brief = reflect_dataset(ds, BabyAIHindsightReflector(), progress=False)  # the default style
     out = reflect_dataset(ds, reflector, progress=False)
     checked = 0
     for rows in episodes(out).values():
@@ -588,6 +596,12 @@ def test_babyai_recommendations_follow_shortest_paths(task):
             row = out[rows[t]]
             plan = reflector.plan(row["env_state"])
             action = row["action_played"]
+            # the default (brief) names only the recommended action, never the one taken
+            recommended = row["feedback_action"][0]
+            assert brief[rows[t]]["feedback"][0].startswith(f"'{recommended}' is the best action here: ")
+            assert brief[rows[t]]["feedback_action"] == [recommended]
+            if action != recommended:
+                assert f"'{action}'" not in brief[rows[t]]["feedback"][0]
             if action in plan.optimal_actions:
                 assert row["feedback"][0].startswith(f"'{action}' was right: it ")
                 assert row["feedback_action"] == [action]
@@ -611,7 +625,14 @@ def test_babyai_staged_tasks_reach_success(task, seed):
 
 
 def test_keydoor_reflector(keydoor_ds):
-    reflector = KeyDoorHindsightReflector()
+    brief = reflect_dataset(keydoor_ds, KeyDoorHindsightReflector(), progress=False)  # default style
+    for row in brief:
+        expected = "go right" if json.loads(row["env_state"])["has_key"] else "go left"
+        assert row["feedback"][0].startswith(f"'{expected}' is the best action here: ")
+        assert row["feedback_action"] == [expected]
+    with pytest.raises(ValueError, match="style"):
+        KeyDoorHindsightReflector(style="loud")
+    reflector = KeyDoorHindsightReflector(style="recommend")
     out = reflect_dataset(keydoor_ds, reflector, progress=False)
     for row in out:
         state = json.loads(row["env_state"])

@@ -535,14 +535,17 @@ class BabyAIHindsightReflector(Reflector):
     """Scripted hindsight expert for BabyAI-Text (the paper's hand-crafted feedback, section 6.6).
 
     Args:
-        style: ``"recommend"`` (default) judges the action taken and names the best one with the
-            reason; ``"brief"`` only names the best action and what it does, never the action
-            taken (a control for the lexical priming of small models: naming a bad action, even
-            as a mistake, raises its probability).
+        style: ``"brief"`` (default) only names the best action and what it does, never the
+            action taken; ``"recommend"`` judges the action taken and names the best one with the
+            reason. ``brief`` is the default because of the priming control of
+            docs/ricl_evidence.md: SmolLM2-135M raises the probability of any action the feedback
+            names, also when it calls it a mistake ("'Y' was a mistake here" moved log pi(Y) by
+            +3.4 nats), so feedback that names the mistake teaches a small model the mistake.
+            ``recommend`` suits models that pass that control.
         max_states: search budget per state.
         cache_size: how many analysed states to remember (episodes revisit states).
 
-    What it says (``recommend`` style), with ``X`` the current subgoal object and its position
+    What it says in ``recommend`` style, with ``X`` the current subgoal object and its position
     relative to the agent as in the observations (``2 steps right and 3 steps forward``):
 
     * the action taken is optimal: ``"'go forward' was right: it brings you one step closer to the
@@ -574,7 +577,7 @@ class BabyAIHindsightReflector(Reflector):
     #: Bumped whenever the planner or the wording changes (part of the cache key).
     version = 1
 
-    def __init__(self, style: str = "recommend", max_states: int = 200_000, cache_size: int = 4096):
+    def __init__(self, style: str = "brief", max_states: int = 200_000, cache_size: int = 4096):
         if style not in ("recommend", "brief"):
             raise ValueError(f"style must be 'recommend' or 'brief', got {style!r}")
         self.style = style

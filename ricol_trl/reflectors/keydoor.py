@@ -25,7 +25,15 @@ class KeyDoorHindsightReflector(Reflector):
     for the door's distance, is ``length`` or, by default, read from the observation
     (``"You are in cell 4 of 7."``).
 
-    What it says:
+    Args:
+        length: corridor length (default: read from the observation text).
+        style: ``"brief"`` (default): ``"'go left' is the best action here: it brings you one step
+            closer to the key (3 steps to your left)."`` -- names only the best action (see
+            :class:`~ricol_trl.reflectors.BabyAIHindsightReflector` for why: small models are
+            primed by any action named, mistakes included); ``"recommend"``: judges the action
+            taken, as below.
+
+    What it says in ``recommend`` style:
 
     * without the key: ``"'go left' was right: it brings you one step closer to the key (3 steps
       to your left)."`` / ``"'go right' was a mistake here: the key, which you do not have yet, is
@@ -49,12 +57,15 @@ class KeyDoorHindsightReflector(Reflector):
     deterministic = True
     version = 1
 
-    def __init__(self, length: int | None = None):
+    def __init__(self, length: int | None = None, style: str = "brief"):
+        if style not in ("recommend", "brief"):
+            raise ValueError(f"style must be 'recommend' or 'brief', got {style!r}")
         self.length = None if length is None else int(length)
+        self.style = style
 
     def fingerprint(self) -> str:
         """Name, wording version and settings."""
-        return json.dumps({"name": self.name, "version": self.version, "length": self.length}, sort_keys=True)
+        return json.dumps({"name": self.name, "version": self.version, "length": self.length, "style": self.style}, sort_keys=True)
 
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
@@ -138,6 +149,10 @@ class KeyDoorHindsightReflector(Reflector):
         pickup = "pick up" in (row.get("actions") or [])
         taken = _action_of(row)
         effect = self._effect(recommended_action, state, length, pickup)
+        if self.style == "brief":
+            if recommended_action == "go right" and state["has_key"] and not effect.startswith("opens"):
+                return f"'{recommended_action}' is the best action here: you carry the key, and it {effect}."
+            return f"'{recommended_action}' is the best action here: it {effect}."
         if taken == recommended_action:
             if recommended_action == "go right" and state["has_key"] and not effect.startswith("opens"):
                 return f"'{taken}' was right: you carry the key, and it {effect}."
@@ -170,4 +185,4 @@ class KeyDoorHindsightReflector(Reflector):
         return [self.reflect_row(view.row) for view in views]
 
     def __repr__(self) -> str:
-        return f"KeyDoorHindsightReflector(length={self.length})"
+        return f"KeyDoorHindsightReflector(length={self.length}, style={self.style!r})"
