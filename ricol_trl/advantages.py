@@ -75,8 +75,9 @@ def _check_finite(name: str, x: torch.Tensor) -> None:
         raise ValueError(f"{name} contains an infinite value (first at index {index})")
 
 
-def _check_logprobs(name: str, logp: torch.Tensor) -> None:
-    """NaN, +inf, rows that are all -inf, rows whose probabilities do not sum to ~1."""
+def _check_logprobs(name: str, logp: torch.Tensor, normalised: bool = True) -> None:
+    """NaN, +inf, rows that are all -inf, rows whose probabilities do not sum to ~1 (only checked
+    when ``normalised``)."""
     _check_no_nan(name, logp)
     if torch.isposinf(logp).any():
         index = tuple(torch.nonzero(torch.isposinf(logp))[0].tolist())
@@ -85,6 +86,8 @@ def _check_logprobs(name: str, logp: torch.Tensor) -> None:
     if empty.any():
         index = tuple(torch.nonzero(empty)[0].tolist())
         raise ValueError(f"{name} has a row that is all -inf (row {index}): a state needs at least one action")
+    if not normalised:
+        return
     sums = logp.exp().sum(dim=-1)
     bad = (sums - 1.0).abs() > PROB_SUM_ATOL
     if bad.any():
@@ -110,8 +113,14 @@ def _check_alpha(alpha: float) -> float:
     return alpha
 
 
-def _action_set_logprobs(logp_base: Any, logp_icl: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _action_set_logprobs(
+    logp_base: Any, logp_icl: Any, renormalise: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Validate the action-set inputs; return renormalised ``(logp_base, logp_icl, pad)``.
+
+    With ``renormalise=True`` the rows may be unnormalised log-scores (e.g.
+    ``ActionScores.sequence_logprobs``): they are defined up to a constant per row and only their
+    ``log_softmax`` is used, so adding a constant to a row changes nothing.
 
     ``logp_base`` is ``[N, K]`` (or ``[S, N, K]``), ``logp_icl`` is ``[N, K]`` or ``[S, N, K]``;
     ``pad`` is the boolean ``-inf`` mask broadcast to ``logp_icl``'s shape.
@@ -129,8 +138,10 @@ def _action_set_logprobs(logp_base: Any, logp_icl: Any) -> tuple[torch.Tensor, t
             f"shape mismatch: logp_base {tuple(logp_base.shape)} vs logp_icl {tuple(logp_icl.shape)}; "
             "expected both [N, K], both [S, N, K], or logp_base [N, K] with logp_icl [S, N, K]"
         )
-    _check_logprobs("logp_base", logp_base)
-    _check_logprobs("logp_icl", logp_icl)
+    if renormalise and torch.isposinf(torch.cat([logp_base.flatten(), logp_icl.flatten()])).any():
+        raise ValueError("logp_base/logp_icl contain +inf")
+    _check_logprobs("logp_base", logp_base, normalised=not renormalise)
+    _check_logprobs("logp_icl", logp_icl, normalised=not renormalise)
     pad = torch.isneginf(logp_base).expand_as(logp_icl)
     if (pad != torch.isneginf(logp_icl)).any():
         index = tuple(torch.nonzero(pad != torch.isneginf(logp_icl))[0].tolist())
@@ -149,7 +160,7 @@ def _action_set_logprobs(logp_base: Any, logp_icl: Any) -> tuple[torch.Tensor, t
 
 
 def ricl_advantages(
-    logp_base: Any, logp_icl: Any, beta: float = 1.0, average_samples: bool = True
+    logp_base: Any, logp_icl: Any, beta: float = 1.0, average_samples: bool = True, renormalise: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """RICL advantages from the log-ratio of the in-context and the base policy (DESIGN.md 1.4).
 
@@ -172,6 +183,10 @@ def ricl_advantages(
             per state, average A_hat over them"): ``A_bar = mean_s A_hat_s = beta * (mean_s rho_s
             + mean_s log Z_s)``, returned as ``[N, K]`` with ``log_z`` ``[N]``. ``False`` keeps the
             sample axis: ``[S, N, K]`` and ``[S, N]``.
+        renormalise: accept unnormalised per-action log-scores (e.g. summed token log-probs) and
+            renormalise each row over the action set first; the result is then invariant to adding
+            a constant to any row. Default ``False``: rows must already sum to 1 (within 1e-3),
+            which catches inputs that are not log-probabilities over the action set.
 
     Returns:
         ``(advantages, log_z)``: ``advantages`` ``[N, K]`` (0 at ``-inf`` padding), ``log_z``
@@ -182,7 +197,7 @@ def ricl_advantages(
         not sum to 1 within 1e-3, padding at different positions in the two inputs, ``beta <= 0``.
     """
     beta = _check_beta(beta)
-    logp_base, logp_icl, pad = _action_set_logprobs(logp_base, logp_icl)
+    logp_base, logp_icl, pad = _action_set_logprobs(logp_base, logp_icl, renormalise)
     pi = logp_base.exp()                                                      # pi(a|x), 0 at padding
     rho = logp_icl.masked_fill(pad, 0.0) - logp_base.masked_fill(pad, 0.0)    # rho = log pi' - log pi
     log_z = -(pi * rho).sum(dim=-1)                                           # log Z = KL(pi || pi')
@@ -192,7 +207,9 @@ def ricl_advantages(
     return advantages, log_z
 
 
-def ricl_target(logp_base: Any, logp_icl: Any, alpha: float, return_log: bool = False) -> torch.Tensor:
+def ricl_target(
+    logp_base: Any, logp_icl: Any, alpha: float, return_log: bool = False, renormalise: bool = False
+) -> torch.Tensor:
     """The RICOL trust-region target over the action set (DESIGN.md 1.5).
 
     ::
@@ -212,13 +229,14 @@ def ricl_target(logp_base: Any, logp_icl: Any, alpha: float, return_log: bool = 
         alpha: in ``[0, 1]``; ``alpha = 0`` returns pi, ``alpha = 1`` returns pi' (the trust region
             interpolates geometrically between them).
         return_log: return ``log pi*`` instead of the probabilities.
+        renormalise: accept unnormalised rows, as in :func:`ricl_advantages`.
 
     Returns:
         ``[N, K]`` target probabilities pi*(a|x) (rows sum to 1; 0 at padding), the weights of the
         weighted-NLL training rows.
     """
     alpha = _check_alpha(alpha)
-    logp_base, logp_icl, pad = _action_set_logprobs(logp_base, logp_icl)
+    logp_base, logp_icl, pad = _action_set_logprobs(logp_base, logp_icl, renormalise)
     if logp_icl.dim() == 3:  # S feedback samples: mean log-probs (geometric means over samples)
         logp_icl = logp_icl.masked_fill(pad, 0.0).mean(dim=0)
         logp_base = logp_base.masked_fill(pad, 0.0).mean(dim=0) if logp_base.dim() == 3 else logp_base

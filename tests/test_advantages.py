@@ -486,3 +486,22 @@ def test_padding_is_gradient_safe():
     A, log_z = ricl_advantages(base, icl)
     (A.sum() + log_z.sum() + ricl_target(base, icl, 0.5).sum()).backward()
     assert torch.isfinite(base.grad).all() and torch.isfinite(icl.grad).all()
+
+
+def test_invariance_to_adding_a_constant_to_a_row():
+    # Scores are log-probabilities up to a per-row constant (e.g. unnormalised summed token
+    # log-probs): with renormalise=True the advantages and the target ignore such constants.
+    torch.manual_seed(0)
+    base = torch.log_softmax(torch.randn(5, 4), -1)
+    icl = torch.log_softmax(torch.randn(5, 4), -1)
+    shift_base = torch.randn(5, 1) * 10
+    shift_icl = torch.randn(5, 1) * 10
+    a_ref, z_ref = ricl_advantages(base, icl, beta=0.7)
+    a, z = ricl_advantages(base + shift_base, icl + shift_icl, beta=0.7, renormalise=True)
+    assert torch.allclose(a, a_ref, atol=1e-5) and torch.allclose(z, z_ref, atol=1e-5)
+    t_ref = ricl_target(base, icl, alpha=0.4)
+    t = ricl_target(base + shift_base, icl + shift_icl, alpha=0.4, renormalise=True)
+    assert torch.allclose(t, t_ref, atol=1e-6)
+    # without renormalise, unnormalised rows are rejected rather than silently misread
+    with pytest.raises(ValueError, match="renormalised over the action set"):
+        ricl_advantages(base + shift_base, icl)
