@@ -401,6 +401,17 @@ def test_expert_plans_win_in_the_env(name):
     assert terminated and reward == pytest.approx(1 - 0.9 * len(actions) / 100)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name,seed", [("two_room-make_win", 10), ("two_room-break_stop-make_win", 0)])
+def test_expert_plans_win_on_hard_families(name, seed):
+    env = make_env(f"babaisai/{name}")
+    env.reset(seed=seed)
+    actions = plan(env)
+    for action in actions:
+        text, reward, terminated, truncated, info = env.step(action)
+    assert terminated and info["success"]
+
+
 def test_lower_bound_is_admissible_along_optimal_plans():
     from ricol_trl.envs.babaisai.expert import lower_bound
 
