@@ -1,5 +1,15 @@
 """The ``ricol-trl`` command line.
 
+``ricol-trl train`` runs :class:`~ricol_trl.trainer.RICOLTrainer`: every field of
+:class:`~ricol_trl.trainer.RICOLConfig` (and of ``transformers.TrainingArguments``) is a flag, plus
+the script options of :class:`TrainScriptArguments` (model, environments, reflector, LoRA). A YAML
+file given with ``--config`` holds the same keys; flags on the command line win, as with
+``trl grpo --config``. It evaluates (greedy) before and after training, prints both success rates
+and saves the adapter, the trajectories and the learning curve under ``output_dir``.
+
+    ricol-trl train --config examples/train_babyai_goto.yaml
+    ricol-trl train --model tiny --env babyai/goto --output_dir outputs/smoke --num_iterations 1
+
 ``ricol-trl eval`` plays episodes with a model (the offline default SmolLM2-135M-Instruct unless
 told otherwise), prints the success rate, mean return and length, and saves the trajectory
 dataset and a summary under ``--output-dir``. Every flag can also come from a YAML file given
@@ -16,9 +26,10 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from typing import Sequence
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "train_parser", "TrainScriptArguments", "expert_reflector"]
 
 
 def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,11 +52,150 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``ricol-trl``."""
+    """The argument parser of ``ricol-trl`` (``train`` has its own, see :func:`train_parser`)."""
     parser = argparse.ArgumentParser(prog="ricol-trl", description="RICOL for LLM agents on Hugging Face TRL")
     commands = parser.add_subparsers(dest="command", required=True)
     _add_eval_arguments(commands.add_parser("eval", help="evaluate a policy on text environments"))
+    commands.add_parser("train", help="train with RICOL (ricol-trl train --help lists the options)", add_help=False)
     return parser
+
+
+@dataclass
+class TrainScriptArguments:
+    """Options of ``ricol-trl train`` beside :class:`~ricol_trl.trainer.RICOLConfig`'s fields."""
+
+    model: str = field(default="default", metadata={"help": "'default' (SmolLM2-135M-Instruct, offline), 'tiny', a folder or a Hub id."})
+    env: str = field(default="babyai/goto", metadata={"help": "Environment id, or several separated by commas."})
+    reflector: str = field(default="expert", metadata={"help": "'expert' (the scripted hindsight expert of the environment family), "
+                                                                "'self' (HFReflector with the policy model), 'openai' (OpenAIReflector) or 'none'."})
+    reflector_model: str | None = field(default=None, metadata={"help": "Model name for reflector='openai'."})
+    reflector_base_url: str | None = field(default=None, metadata={"help": "Endpoint for reflector='openai' (API key from OPENAI_API_KEY)."})
+    feedback_accuracy: float | None = field(default=None, metadata={"help": "Wrap the reflector in NoisyReflector(accuracy) (section 6.6)."})
+    train_dataset: str | None = field(default=None, metadata={"help": "Offline mode: a trajectory dataset folder or Hub id."})
+    lora_r: int = field(default=16, metadata={"help": "LoRA rank (0: train the whole model)."})
+    lora_alpha: int = field(default=32, metadata={"help": "LoRA alpha."})
+    lora_target_modules: str = field(default="all-linear", metadata={"help": "LoRA target modules ('all-linear' or comma-separated names)."})
+    evaluate_before: bool = field(default=True, metadata={"help": "Evaluate (greedy) before training."})
+    evaluate_after: bool = field(default=True, metadata={"help": "Evaluate (greedy) after training."})
+
+
+def expert_reflector(env_id: str):
+    """The scripted hindsight expert of an environment family (``babyai/*``, ``keydoor*``,
+    ``babaisai/*``)."""
+    from .reflectors import BabaIsAIReflector, BabyAIHindsightReflector, KeyDoorHindsightReflector
+
+    family = env_id.split("/", 1)[0]
+    experts = {"babyai": BabyAIHindsightReflector, "keydoor": KeyDoorHindsightReflector, "babaisai": BabaIsAIReflector}
+    if family not in experts:
+        raise ValueError(f"no scripted expert for {env_id!r} (experts: {sorted(experts)}); use --reflector self or openai")
+    return experts[family]()
+
+
+def train_parser():
+    from transformers import HfArgumentParser
+
+    from .trainer import RICOLConfig
+
+    return HfArgumentParser((TrainScriptArguments, RICOLConfig), prog="ricol-trl train")
+
+
+def _yaml_to_argv(path: str, known: set[str]) -> list[str]:
+    import yaml
+
+    with open(path) as handle:
+        values = yaml.safe_load(handle) or {}
+    if not isinstance(values, dict):
+        raise SystemExit(f"ricol-trl train: {path} must hold a mapping of option names to values")
+    unknown = sorted(k for k in values if k.replace("-", "_") not in known)
+    if unknown:
+        raise SystemExit(f"ricol-trl train: unknown option(s) in {path}: {', '.join(unknown)}")
+    argv = []
+    for key, value in values.items():
+        if value is None:
+            continue
+        flag = "--" + key.replace("-", "_")
+        if isinstance(value, (list, tuple)):
+            argv += [flag, *map(str, value)]
+        elif isinstance(value, dict):
+            argv += [flag, json.dumps(value)]
+        else:
+            argv += [flag, str(value)]
+    return argv
+
+
+def run_train(argv: Sequence[str]) -> dict:
+    """Parse ``ricol-trl train`` options (YAML, then flags), train, evaluate; return the figures."""
+    parser = train_parser()
+    argv = list(argv)
+    if "--config" in argv:
+        at = argv.index("--config")
+        if at + 1 >= len(argv):
+            raise SystemExit("ricol-trl train: --config needs a file")
+        known = {action.dest for action in parser._actions}
+        argv = _yaml_to_argv(argv[at + 1], known) + argv[:at] + argv[at + 2 :]
+    script, config = parser.parse_args_into_dataclasses(args=argv)
+    from .trainer import RICOLTrainer
+
+    envs = [e.strip() for e in script.env.split(",") if e.strip()]
+    reflector = None
+    if config.advantage_estimator == "ricl" and script.reflector != "none":
+        if script.reflector == "expert":
+            reflector = expert_reflector(envs[0])
+        elif script.reflector == "openai":
+            from .reflectors import OpenAIReflector
+
+            if not script.reflector_model:
+                raise SystemExit("ricol-trl train: --reflector openai needs --reflector_model")
+            reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url)
+        elif script.reflector != "self":
+            raise SystemExit(f"ricol-trl train: --reflector must be expert, self, openai or none, got {script.reflector!r}")
+    if script.feedback_accuracy is not None and reflector is not None:
+        from .reflectors import NoisyReflector
+
+        reflector = NoisyReflector(reflector, accuracy=script.feedback_accuracy, seed=config.seed)
+    peft_config = None
+    if script.lora_r > 0:
+        from peft import LoraConfig
+
+        targets = script.lora_target_modules
+        peft_config = LoraConfig(r=script.lora_r, lora_alpha=script.lora_alpha, lora_dropout=0.0,
+                                 target_modules=targets if targets == "all-linear" else targets.split(","),
+                                 task_type="CAUSAL_LM")
+    train_dataset = None
+    if script.train_dataset:
+        from .trajectories import load_trajectories
+
+        train_dataset = load_trajectories(script.train_dataset)
+    from .models import load_model
+
+    model, tokenizer = load_model(None if script.model == "default" else script.model)
+    if script.reflector == "self" and reflector is None and config.advantage_estimator == "ricl":
+        from .reflectors import HFReflector
+
+        reflector = HFReflector(model, tokenizer)
+    trainer = RICOLTrainer(model, args=config, env=envs if len(envs) > 1 else envs[0], reflector=reflector,
+                           train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config)
+    trainer.model_id = "HuggingFaceTB/SmolLM2-135M-Instruct" if script.model == "default" else script.model
+    figures: dict = {"output_dir": config.output_dir}
+    started = time.perf_counter()
+    if script.evaluate_before and config.eval_episodes:
+        figures["before"] = trainer.evaluate(metric_key_prefix="eval_before")
+        print(f"before training: success rate {figures['before']['eval_before_success_rate']:.1%} "
+              f"({config.eval_episodes} greedy episodes)")
+    trainer.train(resume_from_checkpoint=config.resume_from_checkpoint)
+    trainer.save_model(config.output_dir)
+    if script.evaluate_after and config.eval_episodes:
+        figures["after"] = trainer.evaluate(metric_key_prefix="eval_after")
+        print(f"after training:  success rate {figures['after']['eval_after_success_rate']:.1%} "
+              f"({config.eval_episodes} greedy episodes)")
+    figures["iterations"] = trainer.iteration_records()
+    figures["seconds"] = round(time.perf_counter() - started, 1)
+    if trainer.is_world_process_zero():
+        trainer.create_model_card()
+        with open(os.path.join(config.output_dir, "summary.json"), "w") as handle:
+            json.dump(figures, handle, indent=2)
+        print(f"adapter, trajectories, learning_curve.png and summary.json saved to {config.output_dir}")
+    return figures
 
 
 def _apply_config(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Namespace:
@@ -124,8 +274,12 @@ def run_eval(args: argparse.Namespace) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ricol-trl`` command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["train"]:
+        run_train(argv[1:])
+        return 0
     parser = build_parser()
-    args = _apply_config(parser, list(sys.argv[1:] if argv is None else argv))
+    args = _apply_config(parser, argv)
     if args.command == "eval":
         if args.episodes < 1 or args.num_envs < 1:
             parser.error("--episodes and --num-envs must be >= 1")

@@ -54,6 +54,7 @@ def score_with_feedback(
     token_level: bool = True,
     chunk_size: int = 64,
     progress: bool = True,
+    base_column: str | None = None,
 ) -> datasets.Dataset:
     """Add pi and pi' log-probabilities (per action and per token) to ``dataset``.
 
@@ -67,7 +68,13 @@ def score_with_feedback(
             logits of that action's tokens; the other actions' logits are dropped at once).
         chunk_size: rows scored per call (bounds memory).
         progress: show a progress bar over rows.
+        base_column: take log pi from this column instead of scoring the plain prompts again
+            (the rollout's ``action_logprobs`` when the policy has not changed since it acted:
+            a third less scoring). Only with ``token_level=False`` (the token terms need the
+            base logits); ``token_logprobs_base`` is then left empty.
     """
+    if base_column is not None and token_level:
+        raise ValueError("base_column needs token_level=False: the per-token terms need the base logits")
     for column in ("prompt", "actions", "action_index", feedback_column):
         if column not in dataset.column_names:
             raise ValueError(f"score_with_feedback needs the column {column!r}; run the reflector first" if column == feedback_column else f"dataset has no column {column!r}")
@@ -75,6 +82,7 @@ def score_with_feedback(
     action_sets = dataset["actions"]
     taken = dataset["action_index"]
     feedbacks = dataset[feedback_column]
+    base_values = dataset[base_column] if base_column is not None else None
     if any(not actions for actions in action_sets):
         raise ValueError("score_with_feedback needs a finite action set on every row (free-text rows have none)")
 
@@ -90,8 +98,11 @@ def score_with_feedback(
             rows = range(start, min(start + chunk_size, len(dataset)))
             # the taken action (or action 0 for an unmatched free-text answer) carries token terms
             keep = [max(taken[i], 0) for i in rows]
-            base = scorer.score([prompts[i] for i in rows], [action_sets[i] for i in rows],
-                                return_logits=keep if token_level else False)
+            if base_column is None:
+                base = scorer.score([prompts[i] for i in rows], [action_sets[i] for i in rows],
+                                    return_logits=keep if token_level else False)
+            else:
+                base = _recorded_scores(scorer, [base_values[i] for i in rows], [action_sets[i] for i in rows])
             items = [(j, s, text) for j, i in enumerate(rows) for s, text in enumerate(feedbacks[i]) if text]
             icl = None
             if items:
@@ -122,7 +133,7 @@ def score_with_feedback(
                 columns["logprobs_base"].append(base_lp.tolist())
                 columns["logprobs_icl"].append([lp.tolist() for lp in icl_lp])
                 columns["completion_ids"].append(base.completion_ids[j][k])
-                columns["token_logprobs_base"].append(base.token_logprobs[j][k].tolist())
+                columns["token_logprobs_base"].append(base.token_logprobs[j][k].tolist() if base.token_logprobs else [])
                 columns["token_delta"].append([d.tolist() for d in deltas] if token_level else [])
                 columns["token_log_z"].append([z.tolist() for z in log_zs] if token_level else [])
             if bar is not None:
@@ -135,6 +146,21 @@ def score_with_feedback(
             dataset = dataset.remove_columns(name)
         dataset = dataset.add_column(name, values)
     return dataset
+
+
+def _recorded_scores(scorer: ActionScorer, logprobs: Sequence[Sequence[float]], action_sets: Sequence[Sequence[str]]):
+    """An :class:`~ricol_trl.scoring.ActionScores` stand-in holding recorded log pi."""
+    from .scoring import ActionScores
+
+    width = max(len(a) for a in action_sets)
+    values = torch.full((len(action_sets), width), float("-inf"))
+    for b, (lp, actions) in enumerate(zip(logprobs, action_sets)):
+        if len(lp) != len(actions):
+            raise ValueError(f"recorded log-probs have {len(lp)} entries for {len(actions)} actions")
+        values[b, : len(lp)] = torch.tensor(lp)
+    return ActionScores(logprobs=values, sequence_logprobs=values, token_logprobs=[],
+                        completion_ids=[[scorer.completion_ids(a) for a in actions] for actions in action_sets],
+                        actions=[list(a) for a in action_sets], token_logits=None)
 
 
 def add_advantages(

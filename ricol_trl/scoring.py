@@ -35,7 +35,10 @@ from typing import Sequence
 
 import torch
 
-__all__ = ["ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS"]
+__all__ = [
+    "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
+    "pack_continuations", "attention_mask_for",
+]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
 _MARK = "\u2063ACTION\u2063"
@@ -110,6 +113,70 @@ def completion_suffix(tokenizer) -> str:
     if eos and eos in suffix:
         suffix = suffix[: suffix.index(eos) + len(eos)]
     return suffix
+
+
+def pack_continuations(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Sequence[Sequence[int]]], offset: int = 0):
+    """Pack each prompt with all of its continuations into one row, for a 4D attention mask.
+
+    Row b is ``prompt_tails[b] + c_1 + ... + c_K``; continuation k sees the prompt (and the
+    ``offset`` tokens of a shared prefix held in a KV cache before it) and itself, causally, but
+    no other continuation, and its position ids restart where the prompt ends, so every
+    continuation is scored exactly as if it followed the prompt alone. This is how one forward
+    (and, in training, one backward) covers all K actions of a state.
+
+    Returns ``(input_ids [B, L], position_ids [B, L], allowed [B, L, offset + L] bool,
+    predictors, targets)`` where ``targets[b][k]`` are continuation k's token ids and
+    ``predictors[b][k]`` the row positions whose logits predict them. Padding is token 0, and a
+    padding query attends to itself only, so no softmax row is empty.
+    """
+    rows, targets, predictors = [], [], []
+    for tail, actions in zip(prompt_tails, completions):
+        if not tail:
+            raise ValueError("each packed row needs at least one prompt token after the shared prefix")
+        row = list(tail)
+        row_targets, row_predictors = [], []
+        for completion in actions:
+            start = len(row)
+            row += completion
+            # token j of the continuation is predicted by the previous token of the row:
+            # the prompt's last token for j = 0, the continuation's own token j-1 after.
+            row_predictors.append([len(tail) - 1] + list(range(start, start + len(completion) - 1)))
+            row_targets.append(list(completion))
+        rows.append(row)
+        targets.append(row_targets)
+        predictors.append(row_predictors)
+
+    batch, length = len(rows), max(map(len, rows))
+    input_ids = torch.zeros(batch, length, dtype=torch.long)
+    positions = torch.zeros(batch, length, dtype=torch.long)
+    allowed = torch.zeros(batch, length, offset + length, dtype=torch.bool)
+    allowed[:, :, :offset] = True
+    causal = torch.ones(length, length, dtype=torch.bool).tril()
+    for b, (tail, actions) in enumerate(zip(prompt_tails, completions)):
+        n_prompt = len(tail)
+        input_ids[b, : len(rows[b])] = torch.tensor(rows[b])
+        positions[b, :n_prompt] = torch.arange(offset, offset + n_prompt)
+        allowed[b, :n_prompt, offset : offset + n_prompt] = causal[:n_prompt, :n_prompt]
+        start = n_prompt
+        for completion in actions:
+            n = len(completion)
+            span = slice(start, start + n)
+            positions[b, span] = torch.arange(offset + n_prompt, offset + n_prompt + n)
+            allowed[b, span, offset : offset + n_prompt] = True
+            allowed[b, span, offset + start : offset + start + n] = causal[:n, :n]
+            start += n
+        pad = torch.arange(start, length)
+        allowed[b, pad, offset + pad] = True
+    return input_ids, positions, allowed, predictors, targets
+
+
+def attention_mask_for(model, allowed: torch.Tensor) -> torch.Tensor:
+    """A ``[B, 1, Q, K]`` mask from a boolean ``allowed [B, Q, K]`` in the form the model's
+    attention implementation takes (boolean for sdpa and flex, additive float otherwise)."""
+    mask = allowed[:, None]
+    if getattr(model.config, "_attn_implementation", "sdpa") not in ("sdpa", "flex_attention"):
+        mask = torch.zeros(mask.shape, dtype=torch.float32).masked_fill(~mask, torch.finfo(torch.float32).min)
+    return mask
 
 
 def _cache_argument(model) -> str:
@@ -438,50 +505,11 @@ class ActionScorer:
 
     def _score_packed(self, prompt_ids, completions, return_logits):
         shared, prefix_layers = self._prefix(prompt_ids)
-
         batch = len(prompt_ids)
-        rows, targets, predictors = [], [], []
-        for ids, actions in zip(prompt_ids, completions):
-            suffix = ids[shared:]
-            row = list(suffix)
-            row_targets, row_predictors = [], []
-            for completion in actions:
-                start = len(row)
-                row += completion
-                # token j of the continuation is predicted by the previous token of the row:
-                # the prompt's last token for j = 0, the continuation's own token j-1 after.
-                preds = [len(suffix) - 1] + list(range(start, start + len(completion) - 1))
-                row_targets.append(completion)
-                row_predictors.append(preds)
-            rows.append(row)
-            targets.append(row_targets)
-            predictors.append(row_predictors)
-
-        length = max(map(len, rows))
-        input_ids = torch.zeros(batch, length, dtype=torch.long)
-        positions = torch.zeros(batch, length, dtype=torch.long)
-        allowed = torch.zeros(batch, length, shared + length, dtype=torch.bool)
-        allowed[:, :, :shared] = True
-        causal = torch.ones(length, length, dtype=torch.bool).tril()
-        for b, (ids, actions) in enumerate(zip(prompt_ids, completions)):
-            n_prompt = len(ids) - shared
-            input_ids[b, : len(rows[b])] = torch.tensor(rows[b])
-            positions[b, :n_prompt] = torch.arange(shared, shared + n_prompt)
-            allowed[b, :n_prompt, shared : shared + n_prompt] = causal[:n_prompt, :n_prompt]
-            start = n_prompt
-            for completion in actions:
-                n = len(completion)
-                span = slice(start, start + n)
-                positions[b, span] = torch.arange(shared + n_prompt, shared + n_prompt + n)
-                allowed[b, span, shared : shared + n_prompt] = True
-                allowed[b, span, shared + start : shared + start + n] = causal[:n, :n]
-                start += n
-            # padding queries attend to themselves only, so no softmax row is empty
-            pad = torch.arange(start, length)
-            allowed[b, pad, shared + pad] = True
-        mask = allowed[:, None]
-        if getattr(self.model.config, "_attn_implementation", "sdpa") not in ("sdpa", "flex_attention"):
-            mask = torch.zeros(mask.shape, dtype=torch.float32).masked_fill(~mask, torch.finfo(torch.float32).min)
+        input_ids, positions, allowed, predictors, targets = pack_continuations(
+            [ids[shared:] for ids in prompt_ids], completions, offset=shared
+        )
+        mask = attention_mask_for(self.model, allowed)
         cache = self._expanded_cache(prefix_layers, batch) if prefix_layers is not None else None
 
         decoder, head = _decoder_and_head(self.model)

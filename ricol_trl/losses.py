@@ -1,0 +1,156 @@
+"""The RICOL update: training rows, packed forwards and the two weighted-NLL losses.
+
+Training rows are plain records (DESIGN.md section 2) built from a scored trajectory dataset:
+
+* ``"target"`` loss -- one row per state: ``prompt_ids``, the token ids of every action of the
+  set (``action_ids``, K lists), and ``weights`` = pi*(a|x) over the K actions (they sum to 1);
+* ``"token_awr"`` loss -- one row per state: ``prompt_ids``, the taken action's ``completion_ids``
+  and ``token_weights``, one clipped, batch-normalised AWR weight per completion token.
+
+Losses, written as DESIGN.md's equations (1.5 and "Per-token form")::
+
+    target:     L = mean_x [ - sum_a pi*(a|x) log pi_theta(a|x) ]        (= KL(pi* || pi_theta) + const)
+    token_awr:  L = sum_{x,i} w_i * ( - log p_theta(y_i | x, y_<i) ) / #tokens
+
+with ``log pi_theta(a|x)`` the action's summed token log-probs renormalised over the action set
+(the same quantity the scorer computes for acting). For the target loss a state's prompt and its
+K continuations are packed in one sequence under a 4D attention mask
+(:func:`ricol_trl.scoring.pack_continuations`): one forward and one backward per state, not K.
+An optional KL-to-reference term ``kl_coef * KL(pi_theta || pi_ref)`` (over the action set, or
+over the vocabulary per token) uses the same model with its adapter disabled as the reference.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Sequence
+
+import torch
+
+from .scoring import attention_mask_for, pack_continuations
+
+__all__ = [
+    "LOSS_TYPES",
+    "packed_action_logprobs",
+    "completion_token_logits",
+    "target_loss",
+    "token_awr_loss",
+    "action_set_kl",
+    "token_kl",
+]
+
+LOSS_TYPES = ("target", "token_awr")
+
+
+def _packed_logits(model, allowed, input_ids, positions, predictors):
+    """Logits at the predictor positions only: ``(logits [B, P, V], column of each position)``.
+
+    ``logits_to_keep`` (a tensor of sequence positions) makes the LM head run on the union of the
+    positions that predict an action token rather than on every prompt token, which saves the
+    [B, L, vocabulary] logits of the prompt (most of the memory of a forward with SmolLM2's 49k
+    vocabulary)."""
+    device = next(model.parameters()).device
+    base = model.module if hasattr(model, "module") else model   # DDP keeps the model in .module
+    mask = attention_mask_for(base, allowed)
+    keep = sorted({p for per_state in predictors for preds in per_state for p in preds})
+    column = {p: j for j, p in enumerate(keep)}
+    logits = model(input_ids=input_ids.to(device), attention_mask=mask.to(device), position_ids=positions.to(device),
+                   use_cache=False, logits_to_keep=torch.tensor(keep, device=device)).logits
+    return logits, column
+
+
+def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
+                           temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``log pi_theta(a|x)`` over each state's action set, with gradients, in one packed forward.
+
+    Args:
+        model: the causal LM (PEFT-wrapped, DDP-wrapped: anything called like one).
+        prompt_ids: B prompts' token ids.
+        action_ids: per prompt, the K_b actions' token ids.
+        temperature: logits are divided by it, as when acting.
+
+    Returns ``(logprobs [B, K_max], valid [B, K_max])``: renormalised over each action set,
+    ``-inf`` where ``valid`` is False (padding of shorter sets).
+    """
+    device = next(model.parameters()).device
+    input_ids, positions, allowed, predictors, targets = pack_continuations(prompt_ids, action_ids)
+    logits, column = _packed_logits(model, allowed, input_ids, positions, predictors)
+    rows = [b for b, per_state in enumerate(predictors) for preds in per_state for _ in preds]
+    cols = [column[p] for per_state in predictors for preds in per_state for p in preds]
+    flat_targets = torch.tensor([t for per_state in targets for c in per_state for t in c], device=device)
+    token_lp = torch.log_softmax(logits[rows, cols].float() / temperature, dim=-1)
+    token_lp = token_lp.gather(-1, flat_targets[:, None]).squeeze(-1)
+    width = max(len(a) for a in action_ids)
+    # sum each action's token log-probs: scatter-add into [B * K_max] slots
+    slot = torch.tensor([b * width + k for b, per_state in enumerate(targets) for k, c in enumerate(per_state) for _ in c],
+                        device=device)
+    sequence = torch.zeros(len(action_ids) * width, device=device, dtype=token_lp.dtype).index_add(0, slot, token_lp)
+    sequence = sequence.view(len(action_ids), width)
+    valid = torch.zeros(len(action_ids), width, dtype=torch.bool, device=device)
+    for b, per_state in enumerate(action_ids):
+        valid[b, : len(per_state)] = True
+    sequence = sequence.masked_fill(~valid, float("-inf"))
+    return torch.log_softmax(sequence, dim=-1), valid
+
+
+def completion_token_logits(model, prompt_ids: Sequence[Sequence[int]], completion_ids: Sequence[Sequence[int]],
+                            temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Logits predicting each completion token, right-padded: ``(logits [B, T, V], targets [B, T],
+    mask [B, T])``, from one forward over the prompt + completion rows (one continuation each)."""
+    device = next(model.parameters()).device
+    input_ids, positions, allowed, predictors, targets = pack_continuations(prompt_ids, [[c] for c in completion_ids])
+    logits, column = _packed_logits(model, allowed, input_ids, positions, predictors)
+    width = max(len(c) for c in completion_ids)
+    index = torch.zeros(len(completion_ids), width, dtype=torch.long)
+    token_targets = torch.zeros(len(completion_ids), width, dtype=torch.long)
+    token_mask = torch.zeros(len(completion_ids), width, dtype=torch.bool)
+    for b, (preds, target) in enumerate(zip(predictors, targets)):
+        n = len(target[0])
+        index[b, :n] = torch.tensor([column[p] for p in preds[0]])
+        token_targets[b, :n] = torch.tensor(target[0])
+        token_mask[b, :n] = True
+    picked = logits.gather(1, index.to(device)[:, :, None].expand(-1, -1, logits.shape[-1]))
+    return picked.float() / temperature, token_targets.to(device), token_mask.to(device)
+
+
+def target_loss(logp_theta: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """``mean_x [ - sum_a pi*(a|x) log pi_theta(a|x) ]``: the weighted NLL whose minimiser over
+    pi_theta is pi* (DESIGN.md 1.5). ``target`` rows are pi* (sum to 1, 0 at padding)."""
+    if valid is None:
+        valid = torch.isfinite(logp_theta)
+    per_action = torch.where(valid, target * logp_theta, torch.zeros_like(logp_theta))
+    return -per_action.sum(dim=-1).mean()
+
+
+def token_awr_loss(token_logp: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``sum_{x,i} w_i (- log p_theta(y_i|x,y_<i)) / #tokens``: per-token advantage-weighted
+    regression with precomputed weights (:func:`ricol_trl.advantages.token_awr_weights`)."""
+    n_tokens = mask.sum().clamp(min=1)
+    return -(torch.where(mask, weights * token_logp, torch.zeros_like(token_logp))).sum() / n_tokens
+
+
+def action_set_kl(logp_theta: torch.Tensor, logp_ref: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``mean_x KL(pi_theta(.|x) || pi_ref(.|x))`` over the action set."""
+    p = logp_theta.exp()
+    term = torch.where(valid, p * (logp_theta - logp_ref), torch.zeros_like(p))
+    return term.sum(dim=-1).mean()
+
+
+def token_kl(logits_theta: torch.Tensor, logits_ref: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean over completion tokens of the exact ``KL(p_theta || p_ref)`` over the vocabulary."""
+    logp = torch.log_softmax(logits_theta, dim=-1)
+    logq = torch.log_softmax(logits_ref, dim=-1)
+    kl = (logp.exp() * (logp - logq)).sum(dim=-1)
+    return torch.where(mask, kl, torch.zeros_like(kl)).sum() / mask.sum().clamp(min=1)
+
+
+@contextlib.contextmanager
+def reference_model(model):
+    """The reference policy: the same model with its PEFT adapter disabled (no second copy)."""
+    base = model.module if hasattr(model, "module") else model
+    disable = getattr(base, "disable_adapter", None)
+    if disable is None:
+        raise ValueError("a KL to the reference needs a PEFT model (pass peft_config): the reference "
+                         "policy is the model with its adapter disabled")
+    with torch.no_grad(), disable():
+        yield base

@@ -1,0 +1,176 @@
+"""``RICOLConfig``: the training arguments of :class:`~ricol_trl.trainer.RICOLTrainer`."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from transformers import TrainingArguments
+
+from ..losses import LOSS_TYPES
+from ..prompts import FEEDBACK_POSITIONS
+
+__all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
+
+ADVANTAGE_ESTIMATORS = ("ricl", "monte_carlo", "rwr")
+
+
+@dataclass
+class RICOLConfig(TrainingArguments):
+    r"""Configuration of :class:`~ricol_trl.trainer.RICOLTrainer` (RICOL: Retrospective In-Context
+    Online Learning, Chen et al., NeurIPS 2025).
+
+    Subclasses :class:`transformers.TrainingArguments`: the optimizer, scheduler, logging,
+    checkpointing and precision fields work as usual. ``max_steps`` is set by the trainer to
+    ``num_iterations * updates_per_iteration`` (one *iteration* = roll out, reflect, score with
+    feedback, estimate advantages, then ``updates_per_iteration`` optimizer steps);
+    ``per_device_train_batch_size`` counts *states* per micro-batch.
+
+    Parameters that control the iterations:
+        num_iterations (`int`, defaults to `4`): outer RICOL iterations (k in pi_k).
+        episodes_per_iteration (`int`, defaults to `16`): episodes collected per iteration, over all
+            processes (each process plays its share).
+        num_envs (`int`, defaults to `8`): environments played side by side per process (one
+            batched scoring call per step).
+        updates_per_iteration (`int`, defaults to `4`): optimizer steps per iteration on that
+            iteration's states (micro-batches cycle through a shuffled order of them).
+        history_window (`int`, defaults to `2`): past (observation, action) pairs in the prompt.
+        rollout_temperature (`float`, defaults to `1.0`): sampling temperature over the action set
+            while collecting; also the temperature of pi in the loss.
+        max_episode_steps (`int` or `None`, defaults to `None`): optional cap on episode length on
+            top of the environment's own limit.
+        rollout_seed (`int`, defaults to `0`): episode i of iteration k is reset with seed
+            ``rollout_seed + k * episodes_per_iteration + i``.
+        env_kwargs (`dict` or `None`): keyword arguments for environments given by id.
+
+    Parameters of RICL (DESIGN.md section 1):
+        advantage_estimator (`str`, defaults to `"ricl"`): ``"ricl"`` (log-ratio of the policy with
+            and without feedback), or the baselines ``"monte_carlo"`` (return-to-go minus a
+            baseline) and ``"rwr"`` (reward-weighted regression, exp(G / beta)); the baselines use
+            no reflector and need ``loss_type="token_awr"``.
+        beta (`float`, defaults to `1.0`): the KL temperature beta of A = beta (rho + log Z).
+        alpha (`float`, defaults to `0.5`): the trust region alpha in [0, 1] of
+            pi* ∝ pi^(1-alpha) pi'^alpha (0 keeps pi, 1 copies pi').
+        num_feedback_samples (`int`, defaults to `1`): reflector samples per state; advantages
+            are averaged over them.
+        feedback_position (`str`, defaults to `"after_observation"`): where feedback goes in the
+            prompt (see :mod:`ricol_trl.prompts`).
+        monte_carlo_baseline (`str` or `None`, defaults to `"batch"`): baseline of the Monte-Carlo
+            estimator: ``"batch"`` mean, ``"state"`` mean over identical observations, or ``None``.
+
+    Parameters of the update:
+        loss_type (`str`, defaults to `"target"`): ``"target"`` -- weighted NLL to pi* over the
+            action set, each state's prompt packed with its K actions (one forward per state);
+            ``"token_awr"`` -- per-token advantage-weighted regression on the taken action.
+        awr_clip (`float`, defaults to `20.0`): upper clip of the per-token AWR weights (after
+            their batch normalisation).
+        kl_coef (`float`, defaults to `0.0`): coefficient of KL(pi_theta || pi_ref), the reference
+            being the model with its adapter disabled; 0 skips the reference forward.
+
+    Evaluation and storage:
+        eval_episodes (`int`, defaults to `8`): greedy episodes played by ``evaluate()``.
+        eval_seed (`int`, defaults to `100000`): evaluation episode i is reset with seed
+            ``eval_seed + i`` (apart from the training seeds).
+        scoring_batch_size (`int`, defaults to `16`): states per scoring forward (rollout and
+            in-context scoring).
+        scoring_precision (`str`, defaults to `"fp32"`): ``"fp32"`` or ``"bf16"`` for scoring.
+        save_trajectories (`bool`, defaults to `True`): save every iteration's scored trajectories
+            under ``output_dir/trajectories/iteration-XXXX`` (needed to resume without redoing
+            rollouts).
+        learning_curve (`bool`, defaults to `True`): write ``output_dir/learning_curve.png`` after
+            training.
+        model_init_kwargs (`dict` or `None`): keyword arguments of ``from_pretrained`` when the model
+            is given by id (``trust_remote_code`` stays off unless set here).
+
+    Defaults changed from ``TrainingArguments``: ``learning_rate=1e-4`` (LoRA),
+    ``per_device_train_batch_size=4``, ``logging_steps=1``, ``save_strategy="no"``,
+    ``ddp_find_unused_parameters=False``.
+    """
+
+    num_iterations: int = field(default=4, metadata={"help": "Outer RICOL iterations."})
+    episodes_per_iteration: int = field(default=16, metadata={"help": "Episodes collected per iteration (all processes)."})
+    num_envs: int = field(default=8, metadata={"help": "Environments played side by side per process."})
+    updates_per_iteration: int = field(default=4, metadata={"help": "Optimizer steps per iteration."})
+    history_window: int = field(default=2, metadata={"help": "Past (observation, action) pairs in the prompt."})
+    rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
+    max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
+    rollout_seed: int = field(default=0, metadata={"help": "Base reset seed of the training episodes."})
+    env_kwargs: dict | None = field(default=None, metadata={"help": "Keyword arguments of environments given by id."})
+    advantage_estimator: str = field(default="ricl", metadata={"help": f"One of {ADVANTAGE_ESTIMATORS}."})
+    beta: float = field(default=1.0, metadata={"help": "KL temperature beta (> 0)."})
+    alpha: float = field(default=0.5, metadata={"help": "Trust region alpha in [0, 1]."})
+    num_feedback_samples: int = field(default=1, metadata={"help": "Reflector samples per state."})
+    feedback_position: str = field(default="after_observation", metadata={"help": f"One of {FEEDBACK_POSITIONS}."})
+    monte_carlo_baseline: str | None = field(default="batch", metadata={"help": "'batch', 'state' or None."})
+    loss_type: str = field(default="target", metadata={"help": f"One of {LOSS_TYPES}."})
+    awr_clip: float = field(default=20.0, metadata={"help": "Upper clip of per-token AWR weights."})
+    kl_coef: float = field(default=0.0, metadata={"help": "Coefficient of KL to the adapter-disabled reference."})
+    eval_episodes: int = field(default=8, metadata={"help": "Greedy evaluation episodes."})
+    eval_seed: int = field(default=100_000, metadata={"help": "Base reset seed of evaluation episodes."})
+    scoring_batch_size: int = field(default=16, metadata={"help": "States per scoring forward."})
+    scoring_precision: str = field(default="fp32", metadata={"help": "'fp32' or 'bf16' scoring."})
+    save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
+    learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
+    model_init_kwargs: dict | None = field(default=None, metadata={"help": "from_pretrained keyword arguments."})
+
+    # TrainingArguments defaults that suit RICOL
+    learning_rate: float = field(default=1e-4, metadata={"help": "Initial AdamW learning rate (LoRA)."})
+    per_device_train_batch_size: int = field(default=4, metadata={"help": "States per micro-batch."})
+    logging_steps: float = field(default=1, metadata={"help": "Log every X optimizer steps."})
+    save_strategy: str = field(default="no", metadata={"help": "Checkpoint strategy ('no', 'steps', 'epoch')."})
+    ddp_find_unused_parameters: bool | None = field(default=False, metadata={"help": "DDP's find_unused_parameters (every LoRA weight is used)."})
+
+    def __post_init__(self):
+        for name in ("env_kwargs", "model_init_kwargs"):   # JSON strings from the command line
+            value = getattr(self, name)
+            if isinstance(value, str):
+                try:
+                    setattr(self, name, json.loads(value))
+                except json.JSONDecodeError as error:
+                    raise ValueError(f"{name} must be a mapping (JSON on the command line): {error}") from None
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), dict):
+                raise ValueError(f"{name} must be a mapping, got {type(getattr(self, name)).__name__}")
+        errors = []
+
+        def check(ok: bool, message: str) -> None:
+            if not ok:
+                errors.append(message)
+
+        for name in ("num_iterations", "episodes_per_iteration", "num_envs", "updates_per_iteration",
+                     "num_feedback_samples", "scoring_batch_size"):
+            value = getattr(self, name)
+            check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
+        check(isinstance(self.history_window, int) and self.history_window >= 0,
+              f"history_window must be an integer >= 0, got {self.history_window!r}")
+        check(isinstance(self.eval_episodes, int) and self.eval_episodes >= 0,
+              f"eval_episodes must be an integer >= 0, got {self.eval_episodes!r}")
+        check(self.max_episode_steps is None or (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1),
+              f"max_episode_steps must be None or an integer >= 1, got {self.max_episode_steps!r}")
+        check(_number(self.beta) and self.beta > 0, f"beta must be > 0, got {self.beta!r}")
+        check(_number(self.alpha) and 0 <= self.alpha <= 1, f"alpha must lie in [0, 1], got {self.alpha!r}")
+        check(_number(self.rollout_temperature) and self.rollout_temperature > 0,
+              f"rollout_temperature must be > 0, got {self.rollout_temperature!r}")
+        check(_number(self.awr_clip) and self.awr_clip > 0, f"awr_clip must be > 0, got {self.awr_clip!r}")
+        check(_number(self.kl_coef) and self.kl_coef >= 0, f"kl_coef must be >= 0, got {self.kl_coef!r}")
+        check(self.loss_type in LOSS_TYPES, f"loss_type must be one of {LOSS_TYPES}, got {self.loss_type!r}")
+        check(self.advantage_estimator in ADVANTAGE_ESTIMATORS,
+              f"advantage_estimator must be one of {ADVANTAGE_ESTIMATORS}, got {self.advantage_estimator!r}")
+        check(self.feedback_position in FEEDBACK_POSITIONS,
+              f"feedback_position must be one of {FEEDBACK_POSITIONS}, got {self.feedback_position!r}")
+        check(self.monte_carlo_baseline in ("batch", "state", None),
+              f"monte_carlo_baseline must be 'batch', 'state' or None, got {self.monte_carlo_baseline!r}")
+        check(self.scoring_precision in ("fp32", "bf16"),
+              f"scoring_precision must be 'fp32' or 'bf16', got {self.scoring_precision!r}")
+        if self.advantage_estimator in ("monte_carlo", "rwr") and self.loss_type == "target":
+            errors.append(
+                f"advantage_estimator={self.advantage_estimator!r} gives only the taken action's advantage; "
+                "loss_type='target' needs one per action (advantage_estimator='ricl'): use loss_type='token_awr'"
+            )
+        if errors:
+            raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
+        super().__post_init__()
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value

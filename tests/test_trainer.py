@@ -1,0 +1,385 @@
+"""RICOLTrainer and RICOLConfig with tiny models: the online iteration, both losses against a
+hand computation, offline mode, adapters, resume, push_to_hub, the CLI, two processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import datasets
+import pytest
+import torch
+from peft import LoraConfig, PeftModel
+
+from ricol_trl import RICOLConfig, RICOLTrainer
+from ricol_trl.advantages import ricl_target, token_awr_weights
+from ricol_trl.models import make_tiny_model
+from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
+from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.scoring import ActionScorer, encode_prompt
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(tmp_path, **overrides) -> RICOLConfig:
+    values = dict(
+        output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
+        updates_per_iteration=2, max_episode_steps=5, per_device_train_batch_size=2, eval_episodes=2,
+        learning_rate=5e-3, disable_tqdm=True, use_cpu=True, seed=0,
+    )
+    values.update(overrides)
+    return RICOLConfig(**values)
+
+
+def lora() -> LoraConfig:
+    return LoraConfig(r=4, lora_alpha=8, target_modules="all-linear", lora_dropout=0.0)
+
+
+def trainer_for(tmp_path, env="babyai/goto", reflector=None, **overrides) -> RICOLTrainer:
+    model, tokenizer = make_tiny_model()
+    reflector = reflector if reflector is not None else BabyAIHindsightReflector()
+    return RICOLTrainer(model, args=config(tmp_path, **overrides), env=env, reflector=reflector,
+                        processing_class=tokenizer, peft_config=lora())
+
+
+def split_state(model):
+    lora_weights, base_weights = {}, {}
+    for name, p in model.named_parameters():
+        (lora_weights if "lora_" in name else base_weights)[name] = p.detach().clone()
+    return lora_weights, base_weights
+
+
+# ---------------------------------------------------------------------------------- config
+@pytest.mark.parametrize("field,value,message", [
+    ("alpha", 1.5, "alpha must lie in [0, 1]"),
+    ("alpha", -0.1, "alpha must lie in [0, 1]"),
+    ("beta", 0.0, "beta must be > 0"),
+    ("history_window", -1, "history_window must be an integer >= 0"),
+    ("episodes_per_iteration", 0, "episodes_per_iteration must be an integer >= 1"),
+    ("loss_type", "ppo", "loss_type must be one of ('target', 'token_awr')"),
+    ("advantage_estimator", "gae", "advantage_estimator must be one of ('ricl', 'monte_carlo', 'rwr')"),
+    ("kl_coef", -1.0, "kl_coef must be >= 0"),
+    ("feedback_position", "top", "feedback_position must be one of"),
+])
+def test_config_rejects_out_of_range_values_naming_the_field(tmp_path, field, value, message):
+    with pytest.raises(ValueError) as error:
+        config(tmp_path, **{field: value})
+    assert message in str(error.value)
+
+
+def test_config_refuses_target_loss_with_a_taken_action_only_estimator(tmp_path):
+    with pytest.raises(ValueError, match="use loss_type='token_awr'"):
+        config(tmp_path, advantage_estimator="monte_carlo", loss_type="target")
+    config(tmp_path, advantage_estimator="monte_carlo", loss_type="token_awr")  # accepted
+
+
+def test_trainer_needs_a_reflector_for_ricl(tmp_path):
+    model, tokenizer = make_tiny_model()
+    with pytest.raises(ValueError, match="needs a reflector"):
+        RICOLTrainer(model, args=config(tmp_path), env="babyai/goto", processing_class=tokenizer)
+
+
+# ---------------------------------------------------------------------------------- online iteration
+def test_one_online_iteration_end_to_end(tmp_path):
+    trainer = trainer_for(tmp_path)
+    lora_before, base_before = split_state(trainer.model)
+    trainer.train()
+    lora_after, base_after = split_state(trainer.model)
+
+    # LoRA weights move, the base weights do not
+    assert any(not torch.equal(lora_before[n], lora_after[n]) for n in lora_before)
+    assert all(torch.equal(base_before[n], base_after[n]) for n in base_before)
+    # iteration metrics went through the Trainer's logging
+    logged = [e for e in trainer.state.log_history if "success_rate" in e]
+    assert len(logged) == 1
+    for key in ("mean_return", "mean_length", "invalid_action_rate", "advantage/mean", "advantage/std",
+                "feedback_fraction", "reflector_failures", "kl_base_to_icl", "time/rollout", "time/reflect", "time/score"):
+        assert key in logged[0]
+    assert logged[0]["episodes"] == 2 and logged[0]["feedback_fraction"] == 1.0
+    assert [e["step"] for e in trainer.state.log_history if "loss" in e] == [1, 2]
+    # the iteration's rows are saved and hold the RICL columns and the training weights
+    rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
+    assert len(rows) == logged[0]["env_steps"]
+    for column in ("feedback", "logprobs_base", "logprobs_icl", "advantages", "train_weights"):
+        assert column in rows.column_names
+    for weights in rows["train_weights"]:
+        assert abs(sum(weights) - 1.0) < 1e-4  # pi* over the action set
+    record = json.loads((tmp_path / "out/trajectories/iteration-0000/metrics.json").read_text())
+    assert record["time/train"] > 0
+    assert (tmp_path / "out/learning_curve.png").stat().st_size > 1000
+
+    metrics = trainer.evaluate()
+    assert metrics["eval_episodes"] == 2 and 0.0 <= metrics["eval_success_rate"] <= 1.0
+
+
+def test_baseline_estimators_run_through_the_same_trainer(tmp_path):
+    for estimator in ("monte_carlo", "rwr"):
+        model, tokenizer = make_tiny_model()
+        trainer = RICOLTrainer(model, args=config(tmp_path / estimator, advantage_estimator=estimator, loss_type="token_awr"),
+                               env="babyai/goto", processing_class=tokenizer, peft_config=lora())
+        trainer.train()
+        rows = datasets.load_from_disk(str(tmp_path / estimator / "out/trajectories/iteration-0000/rows"))
+        assert "feedback" not in rows.column_names  # no reflector in the baselines
+        assert all(len(w) == len(trainer.scorer.completion_ids(a[i])) for w, a, i in
+                   zip(rows["train_weights"], rows["actions"], rows["action_index"]))
+
+
+# ---------------------------------------------------------------------------------- losses by hand
+def _hand_logprobs(model, prompt_ids, action_ids):
+    """log pi(a|x) over the set, one separate forward per (prompt, action): no packing."""
+    sums = []
+    for ids in action_ids:
+        logits = model(torch.tensor([prompt_ids + ids])).logits[0]
+        logp = torch.log_softmax(logits.float(), dim=-1)
+        sums.append(sum(logp[len(prompt_ids) - 1 + j, t] for j, t in enumerate(ids)))
+    return torch.log_softmax(torch.stack(sums), dim=0)
+
+
+def test_target_loss_equals_a_hand_computation(tmp_path):
+    trainer = trainer_for(tmp_path, loss_type="target")
+    tokenizer, model = trainer.processing_class, trainer.model
+    actions = ["turn left", "go forward", "pick up"]
+    prompts = [[{"role": "user", "content": "a red ball"}], [{"role": "user", "content": "the green key is far away"}]]
+    targets = [[0.2, 0.5, 0.3], [0.9, 0.05, 0.05]]
+    rows = [{"prompt_ids": encode_prompt(tokenizer, p), "action_ids": [trainer.scorer.completion_ids(a) for a in actions],
+             "weights": w} for p, w in zip(prompts, targets)]
+    trainer._buffer, trainer._order, trainer._cursor = rows, [0, 1], 0
+    loss = trainer.compute_loss(model, {})
+    expected = torch.stack([
+        -(torch.tensor(w) * _hand_logprobs(model, r["prompt_ids"], r["action_ids"])).sum() for r, w in zip(rows, targets)
+    ]).mean()
+    assert torch.allclose(loss, expected, atol=1e-5)
+
+
+def test_token_awr_loss_equals_a_hand_computation(tmp_path):
+    trainer = trainer_for(tmp_path, loss_type="token_awr")
+    tokenizer, model = trainer.processing_class, trainer.model
+    prompts = [[{"role": "user", "content": "a red ball"}], [{"role": "user", "content": "a wall 2 steps left"}]]
+    completions = [trainer.scorer.completion_ids("go forward"), trainer.scorer.completion_ids("toggle")]
+    weights = [[0.5 + j for j in range(len(c))] for c in completions]
+    rows = [{"prompt_ids": encode_prompt(tokenizer, p), "completion_ids": c, "weights": w}
+            for p, c, w in zip(prompts, completions, weights)]
+    trainer._buffer, trainer._order, trainer._cursor = rows, [0, 1], 0
+    loss = trainer.compute_loss(model, {})
+    total, count = 0.0, 0
+    for r in rows:
+        logp = torch.log_softmax(model(torch.tensor([r["prompt_ids"] + r["completion_ids"]])).logits[0].float(), -1)
+        n = len(r["prompt_ids"])
+        for j, (t, w) in enumerate(zip(r["completion_ids"], r["weights"])):
+            total = total - w * logp[n - 1 + j, t]
+            count += 1
+    assert torch.allclose(loss, total / count, atol=1e-5)
+
+
+def test_training_weights_follow_the_equations(tmp_path):
+    trainer = trainer_for(tmp_path, alpha=0.3)
+    base = [[-1.0, -0.5, -2.0]]
+    icl = [[[-0.2, -2.0, -2.5]]]
+    data = datasets.Dataset.from_dict({"logprobs_base": [[float(v) - torch.logsumexp(torch.tensor(base[0]), 0).item() for v in base[0]]],
+                                       "logprobs_icl": [[[float(v) - torch.logsumexp(torch.tensor(icl[0][0]), 0).item() for v in icl[0][0]]]]})
+    weights = trainer._weights(data)
+    expected = ricl_target(torch.tensor(data["logprobs_base"]), torch.tensor(data["logprobs_icl"][0]), 0.3)
+    assert torch.allclose(torch.tensor(weights), expected, atol=1e-6)
+
+    trainer.args.loss_type, trainer.args.advantage_estimator = "token_awr", "monte_carlo"
+    data = datasets.Dataset.from_dict({"actions": [["go forward", "toggle"]] * 2, "action_index": [0, 1],
+                                       "advantage": [1.0, -1.0]})
+    weights = trainer._weights(data)
+    n0, n1 = len(trainer.scorer.completion_ids("go forward")), len(trainer.scorer.completion_ids("toggle"))
+    table = torch.zeros(2, max(n0, n1))
+    mask = torch.zeros(2, max(n0, n1), dtype=torch.bool)
+    table[0, :n0], table[1, :n1] = 1.0, -1.0
+    mask[0, :n0], mask[1, :n1] = True, True
+    expected = token_awr_weights(table, 0.3, 1.0, mask=mask, clip=20.0)
+    assert torch.allclose(torch.tensor(weights[0]), expected[0, :n0]) and torch.allclose(torch.tensor(weights[1]), expected[1, :n1])
+
+
+def test_kl_to_base_is_zero_before_training_and_logged(tmp_path):
+    trainer = trainer_for(tmp_path, kl_coef=0.5, updates_per_iteration=3)
+    trainer.train()
+    kls = [e["kl_to_base"] for e in trainer.state.log_history if "kl_to_base" in e]
+    assert len(kls) == 3
+    assert abs(kls[0]) < 1e-6          # the adapter starts at zero: pi_theta = pi_ref
+    assert kls[-1] > kls[0]            # and moves away as it trains
+
+
+# ---------------------------------------------------------------------------------- offline mode
+def test_offline_mode_trains_on_a_saved_dataset(tmp_path):
+    data = collect_rollouts(RandomPolicy(seed=3), "keydoor", num_episodes=3, num_envs=3, progress=False)
+    data.save_to_disk(str(tmp_path / "keydoor-trajectories"))
+    loaded = datasets.load_from_disk(str(tmp_path / "keydoor-trajectories"))
+    model, tokenizer = make_tiny_model()
+    trainer = RICOLTrainer(model, args=config(tmp_path, num_iterations=2), train_dataset=loaded,
+                           reflector=KeyDoorHindsightReflector(), processing_class=tokenizer, peft_config=lora())
+    lora_before, _ = split_state(trainer.model)
+    trainer.train()
+    lora_after, _ = split_state(trainer.model)
+    assert any(not torch.equal(lora_before[n], lora_after[n]) for n in lora_before)
+    for k in (0, 1):
+        rows = datasets.load_from_disk(str(tmp_path / f"out/trajectories/iteration-{k:04d}/rows"))
+        assert len(rows) == len(loaded) and sorted(rows["episode_id"]) == sorted(loaded["episode_id"])
+        assert all(any(f) for f in rows["feedback"])  # reflected where feedback was missing
+    with pytest.raises(ValueError, match="needs eval_env"):
+        trainer.evaluate()
+
+
+def test_offline_dataset_with_bad_schema_is_refused(tmp_path):
+    model, tokenizer = make_tiny_model()
+    bad = datasets.Dataset.from_dict({"observation": ["x"]})
+    with pytest.raises(ValueError):
+        RICOLTrainer(model, args=config(tmp_path), train_dataset=bad, reflector=KeyDoorHindsightReflector(),
+                     processing_class=tokenizer)
+
+
+# ---------------------------------------------------------------------------------- adapters
+def test_save_reload_and_apply_the_adapter(tmp_path):
+    trainer = trainer_for(tmp_path)
+    trainer.train()
+    trainer.save_model(str(tmp_path / "adapter"))
+    assert (tmp_path / "adapter/adapter_model.safetensors").exists()
+    trainer.create_model_card()
+    card = (tmp_path / "out/README.md").read_text()
+    assert "- ricol" in card and "- trl" in card and "Retrospective In-Context Learning" in card
+
+    base, tokenizer = make_tiny_model()
+    reloaded = PeftModel.from_pretrained(base, str(tmp_path / "adapter"))
+    prompts = [[{"role": "user", "content": "a red ball 2 steps forward"}]]
+    actions = ["turn left", "go forward", "toggle"]
+    trained = ActionScorer(trainer.model, tokenizer).score(prompts, actions).logprobs
+    applied = ActionScorer(reloaded, tokenizer).score(prompts, actions).logprobs
+    plain = ActionScorer(make_tiny_model()[0], tokenizer).score(prompts, actions).logprobs
+    assert torch.allclose(trained, applied, atol=1e-5)
+    assert not torch.allclose(trained, plain, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------- resume
+def test_resume_continues_the_iteration_count_without_duplicates(tmp_path):
+    from transformers import TrainerCallback
+
+    class StopAfter(TrainerCallback):
+        def on_step_end(self, args, state, control, **kwargs):
+            if state.global_step == 3:
+                control.should_save = True
+                control.should_training_stop = True
+
+    common = dict(num_iterations=2, updates_per_iteration=2, save_strategy="steps", save_steps=100)
+    # uninterrupted reference run
+    reference = trainer_for(tmp_path / "reference", **common)
+    reference.train()
+    # interrupted after step 3 (in the middle of iteration 1), then resumed
+    first = trainer_for(tmp_path / "resumed", **common)
+    first.add_callback(StopAfter())
+    first.train()
+    assert first.state.global_step == 3
+    saved = tmp_path / "resumed/out/trajectories/iteration-0001/rows"
+    stamp = sorted((p.name, p.stat().st_mtime_ns) for p in saved.iterdir())
+
+    second = trainer_for(tmp_path / "resumed", **common)
+    second.train(resume_from_checkpoint=str(tmp_path / "resumed/out/checkpoint-3"))
+    assert second.state.global_step == 4
+    iterations = sorted(p.name for p in (tmp_path / "resumed/out/trajectories").iterdir())
+    assert iterations == ["iteration-0000", "iteration-0001"]
+    # iteration 1 was reloaded, not collected again
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in saved.iterdir()) == stamp
+    assert [r["iteration"] for r in second.iteration_records()] == [0, 1]
+    rows = [datasets.load_from_disk(str(tmp_path / f"resumed/out/trajectories/iteration-{k:04d}/rows")) for k in (0, 1)]
+    keys = [(e, s) for r in rows for e, s in zip(r["episode_id"], r["step"])]
+    assert len(keys) == len(set(keys))
+    # and the resumed run ends where the uninterrupted one does
+    a, _ = split_state(reference.model)
+    b, _ = split_state(second.model)
+    assert all(torch.allclose(a[n], b[n], atol=1e-6) for n in a)
+
+
+# ---------------------------------------------------------------------------------- hub
+def test_push_to_hub_uploads_adapter_and_model_card(tmp_path, fake_hub):
+    trainer = trainer_for(tmp_path, push_to_hub=False, hub_model_id="user/ricol-goto", hub_token="hf_dummy_token")
+    trainer.train()
+    trainer.push_to_hub()
+    files = fake_hub.files("user/ricol-goto")
+    assert "adapter_model.safetensors" in files and "adapter_config.json" in files
+    card = files["README.md"].decode()
+    assert "ricol" in card and "trl" in card and "Retrospective In-Context Learning" in card
+    assert not fake_hub.unhandled
+
+
+# ---------------------------------------------------------------------------------- CLI
+def test_cli_train_with_a_yaml_file(tmp_path):
+    yaml_file = tmp_path / "train.yaml"
+    yaml_file.write_text(
+        "model: tiny\nenv: keydoor\nreflector: expert\n"
+        f"output_dir: {tmp_path / 'cli'}\nnum_iterations: 1\nepisodes_per_iteration: 2\nnum_envs: 2\n"
+        "updates_per_iteration: 1\nper_device_train_batch_size: 2\neval_episodes: 2\nmax_episode_steps: 6\n"
+        "lora_r: 4\ndisable_tqdm: true\nuse_cpu: true\n"
+    )
+    from ricol_trl.cli import main
+
+    assert main(["train", "--config", str(yaml_file), "--alpha", "0.25"]) == 0
+    summary = json.loads((tmp_path / "cli/summary.json").read_text())
+    assert "eval_before_success_rate" in summary["before"] and "eval_after_success_rate" in summary["after"]
+    assert len(summary["iterations"]) == 1
+    assert (tmp_path / "cli/adapter_model.safetensors").exists()
+    assert (tmp_path / "cli/learning_curve.png").exists()
+    record = json.loads((tmp_path / "cli/trajectories/iteration-0000/metrics.json").read_text())
+    assert record["episodes"] == 2
+    # the flag overrode the file's default: pi* = pi^(0.75) pi'^(0.25)
+    rows = datasets.load_from_disk(str(tmp_path / "cli/trajectories/iteration-0000/rows"))
+    expected = ricl_target(torch.tensor(rows["logprobs_base"]), torch.tensor(rows["logprobs_icl"]).transpose(0, 1), 0.25)
+    assert torch.allclose(torch.tensor(rows["train_weights"]), expected, atol=1e-5)
+
+
+def test_cli_train_rejects_unknown_yaml_keys(tmp_path):
+    yaml_file = tmp_path / "bad.yaml"
+    yaml_file.write_text("model: tiny\nnot_an_option: 3\n")
+    from ricol_trl.cli import main
+
+    with pytest.raises(SystemExit, match="not_an_option"):
+        main(["train", "--config", str(yaml_file)])
+
+
+# ---------------------------------------------------------------------------------- two processes
+@pytest.mark.slow
+def test_two_process_accelerate_run(tmp_path):
+    script = tmp_path / "train2.py"
+    script.write_text(f"""
+import os, json, torch
+torch.set_num_threads(1)
+from peft import LoraConfig
+from ricol_trl import RICOLConfig, RICOLTrainer
+from ricol_trl.models import make_tiny_model
+from ricol_trl.reflectors import KeyDoorHindsightReflector
+model, tokenizer = make_tiny_model()
+args = RICOLConfig(output_dir={str(tmp_path / 'ddp')!r}, num_iterations=2, episodes_per_iteration=4, num_envs=2,
+                   updates_per_iteration=2, per_device_train_batch_size=2, max_episode_steps=6, eval_episodes=4,
+                   disable_tqdm=True, use_cpu=True, learning_rate=5e-3)
+trainer = RICOLTrainer(model, args=args, env="keydoor", reflector=KeyDoorHindsightReflector(),
+                       processing_class=tokenizer, peft_config=LoraConfig(r=4, target_modules="all-linear"))
+trainer.train()
+metrics = trainer.evaluate()
+lora = {{n: p.detach().sum().item() for n, p in trainer.model.named_parameters() if "lora_" in n}}
+with open({str(tmp_path / 'ddp')!r} + f"/rank{{args.process_index}}.json", "w") as f:
+    json.dump({{"world": args.world_size, "eval": metrics, "lora": lora,
+               "records": [json.load(open(p)) for p in sorted(__import__('glob').glob({str(tmp_path / 'ddp')!r} + f"/trajectories/*-rank{{args.process_index}}/metrics.json"))]}}, f)
+""")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    result = subprocess.run(
+        # accelerate's --cpu launches one process; --multi_gpu starts torchrun, and use_cpu=True makes
+        # the Trainer run DDP over gloo on the CPU
+        [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+         "--mixed_precision", "no", "--dynamo_backend", "no", str(script)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    ranks = [json.loads((tmp_path / f"ddp/rank{r}.json").read_text()) for r in (0, 1)]
+    assert all(r["world"] == 2 for r in ranks)
+    # each process played its share; metrics are summed over both
+    assert all(r["eval"]["eval_episodes"] == 4 for r in ranks)
+    assert all([x["episodes"] for x in r["records"]] == [4, 4] for r in ranks)
+    # data parallel: both processes hold the same adapter after training
+    assert ranks[0]["lora"].keys() == ranks[1]["lora"].keys()
+    assert all(abs(ranks[0]["lora"][n] - ranks[1]["lora"][n]) < 1e-5 for n in ranks[0]["lora"])
+    shards = sorted(p.name for p in (tmp_path / "ddp/trajectories").iterdir())
+    assert shards == ["iteration-0000-rank0", "iteration-0000-rank1", "iteration-0001-rank0", "iteration-0001-rank1"]
