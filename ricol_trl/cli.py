@@ -189,6 +189,8 @@ def run_train(argv: Sequence[str]) -> dict:
         print(f"after training:  success rate {figures['after']['eval_after_success_rate']:.1%} "
               f"({config.eval_episodes} greedy episodes)")
     figures["iterations"] = trainer.iteration_records()
+    if config.learning_curve and trainer.is_world_process_zero():
+        trainer.plot_learning_curve()   # again, now with the evaluation after training
     figures["seconds"] = round(time.perf_counter() - started, 1)
     if trainer.is_world_process_zero():
         trainer.create_model_card()

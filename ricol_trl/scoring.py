@@ -30,7 +30,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch

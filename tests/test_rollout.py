@@ -6,7 +6,7 @@ import torch
 
 from ricol_trl.envs import make_env
 from ricol_trl.models import make_tiny_model
-from ricol_trl.prompts import FEEDBACK_HEADER, build_messages
+from ricol_trl.prompts import FEEDBACK_HEADER
 from ricol_trl.rollout import GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts
 from ricol_trl.trajectories import (
     FEATURES,

@@ -28,7 +28,7 @@ import shutil
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import datasets
 import torch
@@ -75,6 +75,14 @@ class _Pacer(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict[str, int]:
         return {"micro_batch": index}
+
+
+def _padded(values: list[list[float]], like: torch.Tensor) -> torch.Tensor:
+    """Right-pad ragged rows with zeros into a tensor of ``like``'s shape, dtype and device."""
+    out = torch.zeros_like(like)
+    for b, row in enumerate(values):
+        out[b, : len(row)] = torch.tensor(row, dtype=like.dtype, device=like.device)
+    return out
 
 
 def _collate_pacer(features: list[dict[str, int]]) -> dict[str, torch.Tensor]:
@@ -206,6 +214,7 @@ class RICOLTrainer(Trainer):
         self._cursor = 0
         self._order: list[int] = []
         self._iteration_started: float | None = None
+        self._eval_seconds = 0.0
         self._step_metrics: dict[str, list[float]] = {}
         self.skipped_nonfinite_steps = 0
 
@@ -340,13 +349,15 @@ class RICOLTrainer(Trainer):
         done = self.state.global_step - iteration * self.args.updates_per_iteration
         self._cursor = done * self.args.gradient_accumulation_steps * self.args.per_device_train_batch_size
         self._iteration_started = time.perf_counter()
+        self._eval_seconds = 0.0
         self.log({k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
 
     def _finish_iteration(self) -> None:
         """Record the optimisation time of the iteration that just ended."""
         if self._buffer_iteration is None or self._iteration_started is None:
             return
-        elapsed = time.perf_counter() - self._iteration_started
+        # evaluations run inside the training loop are not optimisation time
+        elapsed = time.perf_counter() - self._iteration_started - self._eval_seconds
         path = self._iteration_path(self._buffer_iteration) / "metrics.json"
         if self.args.save_trajectories and path.exists():
             record = json.loads(path.read_text())
@@ -427,10 +438,7 @@ class RICOLTrainer(Trainer):
         prompts = [r["prompt_ids"] for r in rows]
         if self.args.loss_type == "target":
             logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature)
-            target = torch.zeros_like(logp)
-            for b, r in enumerate(rows):
-                target[b, : len(r["weights"])] = torch.tensor(r["weights"], device=logp.device)
-            loss = target_loss(logp, target, valid)
+            loss = target_loss(logp, _padded([r["weights"] for r in rows], logp), valid)
             if self.args.kl_coef > 0:
                 with reference_model(model) as reference:
                     logp_ref, _ = packed_action_logprobs(reference, prompts, [r["action_ids"] for r in rows], temperature)
@@ -439,10 +447,7 @@ class RICOLTrainer(Trainer):
             completions = [r["completion_ids"] for r in rows]
             logits, targets, mask = completion_token_logits(model, prompts, completions, temperature)
             token_logp = torch.log_softmax(logits, dim=-1).gather(-1, targets[..., None]).squeeze(-1)
-            weights = torch.zeros_like(token_logp)
-            for b, r in enumerate(rows):
-                weights[b, : len(r["weights"])] = torch.tensor(r["weights"], device=weights.device)
-            loss = token_awr_loss(token_logp, weights, mask)
+            loss = token_awr_loss(token_logp, _padded([r["weights"] for r in rows], token_logp), mask)
             if self.args.kl_coef > 0:
                 with reference_model(model) as reference:
                     logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature)
@@ -495,6 +500,7 @@ class RICOLTrainer(Trainer):
         keep = ("episodes", "env_steps", "success_rate", "mean_return", "mean_length", "invalid_action_rate")
         metrics = {f"{metric_key_prefix}_{k}": stats[k] for k in keep}
         metrics[f"{metric_key_prefix}_runtime"] = time.perf_counter() - started
+        self._eval_seconds += metrics[f"{metric_key_prefix}_runtime"]
         self.log(metrics)
         self.control = self.callback_handler.on_evaluate(self.args, self.state, self.control, metrics)
         return metrics
@@ -528,11 +534,14 @@ class RICOLTrainer(Trainer):
         path = Path(path) if path is not None else Path(self.args.output_dir) / "learning_curve.png"
         fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
         ax.plot(steps, [r["success_rate"] for r in records], marker="o", label="training rollouts (sampled)")
-        evals = [(e["step"], e["eval_success_rate"]) for e in self.state.log_history if "eval_success_rate" in e]
+        # greedy evaluations (evaluate() with any prefix), placed at the environment steps that the
+        # iterations finished by then had used
+        finished = [0.0] + steps
+        evals = [(finished[min(e["step"] // self.args.updates_per_iteration, len(records))], v)
+                 for e in self.state.log_history for k, v in e.items()
+                 if k.startswith("eval") and k.endswith("success_rate")]
         if evals:
-            per_update = {i * self.args.updates_per_iteration: s for i, s in enumerate([0.0] + steps)}
-            xs = [per_update.get(step, steps[-1]) for step, _ in evals]
-            ax.plot(xs, [v for _, v in evals], marker="s", linestyle="--", label="evaluation (greedy)")
+            ax.plot([x for x, _ in evals], [v for _, v in evals], marker="s", linestyle="--", label="evaluation (greedy)")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
