@@ -16,8 +16,11 @@ the figures (success rate and mean return against cumulative environment steps) 
     python benchmarks/goto_learning.py                          # ~45 minutes on 2 cores
     python benchmarks/goto_learning.py --model tiny --iterations 1 --episodes 2   # smoke run
 
-TRL's GRPOTrainer is not in this comparison yet: it trains on generated completions, and the
-default model's free generation is unusable as a BabyAI policy (DESIGN.md 5).
+* ``grpo``: TRL's own ``GRPOTrainer`` with :mod:`ricol_trl.grpo`'s multi-turn rollout function
+  (an episode = one completion of actions and masked observation turns, reward = its return,
+  groups of 4 episodes from one seed), the same total number of training episodes, so the same
+  environment-step budget. Its policy sees the whole conversation (multi-turn GRPO's format)
+  and is evaluated the same way; the others see the last two steps.
 """
 
 from __future__ import annotations
@@ -75,6 +78,69 @@ def run(method: str, args) -> dict:
     }
 
 
+def run_grpo(args) -> dict:
+    import os as _os
+
+    _os.environ.setdefault("TRL_EXPERIMENTAL_SILENCE", "1")
+    import torch
+    from peft import LoraConfig
+    from transformers import TrainerCallback
+    from trl import GRPOConfig, GRPOTrainer
+
+    from ricol_trl.grpo import episode_prompts, episode_return_reward, make_rollout_func, play_conversations
+    from ricol_trl.models import load_model
+
+    group = 4
+    if args.episodes % group:
+        raise SystemExit(f"grpo needs --episodes divisible by {group}")
+    steps_per_iteration = args.episodes // group
+    model, tokenizer = load_model(None if args.model == "default" else args.model)
+    # the training seeds of RICOL's iterations (rollout_seed 0 + k * episodes + i), one group each
+    prompts = episode_prompts("babyai/goto", seeds=range(args.iterations * steps_per_iteration))
+    eval_seeds = [100_000 + i for i in range(args.eval_episodes)]   # RICOLConfig's eval seeds
+    rollout = make_rollout_func("babyai/goto", prompts, max_episode_steps=args.max_steps, seed=args.seed)
+    lengths: list[int] = []
+
+    def counted(batch_prompts, trainer):
+        out = rollout(batch_prompts, trainer)
+        lengths.extend(out["length"])
+        return out
+
+    evals, env_steps = [], []
+
+    def evaluate(trainer_model):
+        played = play_conversations(trainer_model, tokenizer, "babyai/goto", eval_seeds, args.max_steps, greedy=True)
+        evals.append({"success_rate": sum(e["success"] for e in played) / len(played),
+                      "mean_return": sum(e["episode_return"] for e in played) / len(played)})
+        env_steps.append(float(sum(lengths)))
+
+    class EvalEveryIteration(TrainerCallback):
+        def on_step_end(self, cb_args, state, control, model=None, **kwargs):
+            if state.global_step % steps_per_iteration == 0:
+                evaluate(model)
+
+    config = GRPOConfig(
+        output_dir=os.path.join(args.workdir, "grpo"), num_generations=group, per_device_train_batch_size=group,
+        max_steps=args.iterations * steps_per_iteration, learning_rate=args.lr, lr_scheduler_type="constant",
+        logging_steps=1, report_to="none", use_cpu=not torch.cuda.is_available(), bf16=False,
+        max_completion_length=8192, disable_tqdm=True, seed=args.seed, save_strategy="no",
+    )
+    trainer = GRPOTrainer(model=model, reward_funcs=episode_return_reward, args=config, train_dataset=prompts,
+                          processing_class=tokenizer, rollout_func=counted,
+                          peft_config=LoraConfig(r=8, lora_alpha=16, target_modules="all-linear", lora_dropout=0.0),
+                          callbacks=[EvalEveryIteration()])
+    started = time.perf_counter()
+    evaluate(trainer.model)
+    trainer.train()
+    return {
+        "env_steps": env_steps,
+        "eval_success_rate": [e["success_rate"] for e in evals],
+        "eval_mean_return": [e["mean_return"] for e in evals],
+        "train_mean_reward": [e["reward"] for e in trainer.state.log_history if "reward" in e],
+        "seconds": time.perf_counter() - started,
+    }
+
+
 def plot(results: dict, path: str) -> None:
     import matplotlib
 
@@ -97,7 +163,7 @@ def plot(results: dict, path: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="default")
-    parser.add_argument("--methods", default="ricol,rwr,monte_carlo")
+    parser.add_argument("--methods", default="ricol,rwr,monte_carlo,grpo")
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=4, help="episodes per iteration")
     parser.add_argument("--updates", type=int, default=4, help="optimizer steps per iteration")
@@ -113,9 +179,9 @@ def main() -> None:
     args = parser.parse_args()
     results = {}
     for method in [m.strip() for m in args.methods.split(",") if m.strip()]:
-        if method not in METHODS:
-            parser.error(f"unknown method {method!r}; choose from {sorted(METHODS)}")
-        results[method] = run(method, args)
+        if method not in METHODS and method != "grpo":
+            parser.error(f"unknown method {method!r}; choose from {sorted(METHODS) + ['grpo']}")
+        results[method] = run_grpo(args) if method == "grpo" else run(method, args)
         print(method, json.dumps(results[method]))
     summary = {"command": "python benchmarks/goto_learning.py", "args": vars(args), "results": results}
     os.makedirs(os.path.dirname(args.output) or ".", exist_ok=True)

@@ -383,3 +383,18 @@ with open({str(tmp_path / 'ddp')!r} + f"/rank{{args.process_index}}.json", "w") 
     assert all(abs(ranks[0]["lora"][n] - ranks[1]["lora"][n]) < 1e-5 for n in ranks[0]["lora"])
     shards = sorted(p.name for p in (tmp_path / "ddp/trajectories").iterdir())
     assert shards == ["iteration-0000-rank0", "iteration-0000-rank1", "iteration-0001-rank0", "iteration-0001-rank1"]
+
+
+def test_a_fresh_run_moves_an_earlier_runs_trajectories_aside(tmp_path):
+    first = trainer_for(tmp_path)
+    first.train()
+    old = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
+    second = trainer_for(tmp_path, episodes_per_iteration=3)
+    with pytest.warns(UserWarning, match="earlier run"):
+        second.train()
+    new = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
+    assert len(set(new["episode_id"])) == 3          # collected again, not the earlier run's rows
+    aside = [p for p in (tmp_path / "out").iterdir() if p.name.startswith("trajectories-previous-")]
+    assert len(aside) == 1
+    kept = datasets.load_from_disk(str(aside[0] / "iteration-0000/rows"))
+    assert kept["episode_id"] == old["episode_id"]   # nothing lost

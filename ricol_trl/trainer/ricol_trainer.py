@@ -477,7 +477,17 @@ class RICOLTrainer(Trainer):
         super().log(logs, start_time)
 
     def train(self, resume_from_checkpoint: str | bool | None = None, trial=None, ignore_keys_for_eval=None, **kwargs):
-        """Run the RICOL iterations (see the module docstring); resumable from a checkpoint."""
+        """Run the RICOL iterations (see the module docstring); resumable from a checkpoint.
+
+        A fresh run (no ``resume_from_checkpoint``) in an ``output_dir`` that already holds an
+        earlier run's trajectories moves them aside to ``trajectories-previous-<time>`` (with a
+        warning) instead of reusing or deleting them."""
+        if not resume_from_checkpoint and self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir()):
+            if self.is_world_process_zero():
+                aside = self.trajectories_dir.with_name(f"trajectories-previous-{time.strftime('%Y%m%d-%H%M%S')}")
+                warnings.warn(f"{self.trajectories_dir} holds an earlier run's iterations; moved to {aside.name}")
+                os.replace(self.trajectories_dir, aside)
+            self.accelerator.wait_for_everyone()
         output = super().train(resume_from_checkpoint=resume_from_checkpoint, trial=trial,
                                ignore_keys_for_eval=ignore_keys_for_eval, **kwargs)
         self._finish_iteration()
