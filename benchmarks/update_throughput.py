@@ -6,7 +6,10 @@ sequences, pre-tokenised with the loss on the action tokens only, which is what 
 (state, action) rows costs with an off-the-shelf trainer. RICOLTrainer's ``"target"`` loss packs
 each state's prompt with its K actions into one sequence (4D attention mask) and runs the LM head
 on the action positions only. Same model (the default SmolLM2-135M-Instruct), the same LoRA
-(r=8, all linear layers), the same optimizer, the same S states per optimizer step.
+(r=8, all linear layers), the same optimizer, the same S states per optimizer step, and one
+state per micro-batch for both (K rows for SFT, one packed row for RICOL) with S accumulation
+steps, which is what fits in memory: one micro-batch of all S*K rows needs more than 17 GB in fp32
+and was killed.
 
 Each trainer runs in its own subprocess (so peak resident memory is its own) for ``--steps``
 optimizer steps; the first step is a warm-up and not timed (for RICOL it also holds the
@@ -93,24 +96,26 @@ def run_one(kind: str, model_name: str, states: int, steps: int, seed: int, bf16
     if kind == "sft":
         from trl import SFTConfig, SFTTrainer
 
-        config = SFTConfig(per_device_train_batch_size=len(sft_rows), max_length=None, dataset_num_proc=None,
-                           gradient_checkpointing=False, **common)
+        # one state's K rows per micro-batch, S micro-batches accumulated: the same rows per step
+        config = SFTConfig(per_device_train_batch_size=ACTIONS, gradient_accumulation_steps=len(data), max_length=None,
+                           dataset_num_proc=None, gradient_checkpointing=False, **common)
         trainer = SFTTrainer(model=model, args=config, train_dataset=datasets.Dataset.from_list(sft_rows * steps),
                              processing_class=tokenizer, peft_config=lora, callbacks=[timer.make()])
-        longest = max(len(r["input_ids"]) for r in sft_rows)
-        forwarded = longest * len(sft_rows)           # right-padded batch
+        forwarded = sum(max(len(r["input_ids"]) for r in sft_rows[i * ACTIONS:(i + 1) * ACTIONS]) * ACTIONS
+                        for i in range(len(data)))     # each micro-batch right-padded
     else:
         from ricol_trl import RICOLConfig, RICOLTrainer
 
-        config = RICOLConfig(num_iterations=1, updates_per_iteration=steps, per_device_train_batch_size=len(data),
+        # one packed state per micro-batch, S micro-batches accumulated
+        config = RICOLConfig(num_iterations=1, updates_per_iteration=steps, per_device_train_batch_size=1,
+                             gradient_accumulation_steps=len(data),
                              eval_episodes=0, save_trajectories=False, learning_curve=False, alpha=1.0, **{
                                  k: v for k, v in common.items() if k != "max_steps"})
         trainer = RICOLTrainer(model, args=config, train_dataset=data, processing_class=tokenizer, peft_config=lora,
                                callbacks=[timer.make()])
-        longest = max(len(r["input_ids"]) for r in sft_rows)
         per_state = [sum(len(r["input_ids"]) for r in sft_rows[i * ACTIONS:(i + 1) * ACTIONS]) -
                      (ACTIONS - 1) * sum(1 for t in sft_rows[i * ACTIONS]["labels"] if t == -100) for i in range(len(data))]
-        forwarded = max(per_state) * len(data)        # packed rows, right-padded
+        forwarded = sum(per_state)                    # one packed row per micro-batch
     trainer.train()
     timed = timer.times[1:]
     result = {

@@ -99,6 +99,7 @@ def test_one_online_iteration_end_to_end(tmp_path):
                 "feedback_fraction", "reflector_failures", "kl_base_to_icl", "time/rollout", "time/reflect", "time/score"):
         assert key in logged[0]
     assert logged[0]["episodes"] == 2 and logged[0]["feedback_fraction"] == 1.0
+    assert abs(logged[0]["kl_to_base"]) < 1e-6   # iteration 0: the adapter is still zero
     assert [e["step"] for e in trainer.state.log_history if "loss" in e] == [1, 2]
     # the iteration's rows are saved and hold the RICL columns and the training weights
     rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
@@ -198,10 +199,12 @@ def test_training_weights_follow_the_equations(tmp_path):
 
 
 def test_kl_to_base_is_zero_before_training_and_logged(tmp_path):
-    trainer = trainer_for(tmp_path, kl_coef=0.5, updates_per_iteration=3)
+    trainer = trainer_for(tmp_path, kl_coef=0.5, updates_per_iteration=3, num_iterations=2)
     trainer.train()
-    kls = [e["kl_to_base"] for e in trainer.state.log_history if "kl_to_base" in e]
-    assert len(kls) == 3
+    per_iteration = [e["kl_to_base"] for e in trainer.state.log_history if "kl_to_base" in e and "iteration" in e]
+    assert len(per_iteration) == 2 and abs(per_iteration[0]) < 1e-6 and per_iteration[1] > 1e-6
+    kls = [e["kl_to_base"] for e in trainer.state.log_history if "kl_to_base" in e and "loss" in e]
+    assert len(kls) == 6
     assert abs(kls[0]) < 1e-6          # the adapter starts at zero: pi_theta = pi_ref
     assert kls[-1] > kls[0]            # and moves away as it trains
 

@@ -336,7 +336,7 @@ class RICOLTrainer(Trainer):
             data, record = loaded
         else:
             data, times = self._build_iteration(iteration)
-            record = {"iteration": iteration, **self._metrics(data), **times}
+            record = {"iteration": iteration, **self._metrics(data), **self._kl_to_base(data), **times}
             if self.args.save_trajectories:
                 self._save_iteration(iteration, data, record)
         self._buffer = self._rows(data)
@@ -417,6 +417,31 @@ class RICOLTrainer(Trainer):
             "reflector_failures": errors,
             "kl_base_to_icl": lz / lz_n if lz_n else 0.0,
         }
+
+    KL_STATES = 32  # states per iteration on which the KL to the base policy is measured
+
+    def _kl_to_base(self, data: datasets.Dataset) -> dict[str, float]:
+        """``kl_to_base``: mean KL(pi_k || pi_base) over the action set on up to
+        :attr:`KL_STATES` of the iteration's states (evenly spaced), pi_base being the model with
+        its adapter disabled. Empty without adapters."""
+        disable = getattr(self.model, "disable_adapter", None)
+        if disable is None or not len(data) or "logprobs_base" not in data.column_names:
+            return {}
+        rows = sorted({int(i * len(data) / self.KL_STATES) for i in range(min(self.KL_STATES, len(data)))})
+        subset = data.select(rows)
+        # the prefix cache is keyed by the weights, which disabling the adapter leaves untouched
+        self.scorer.clear_cache()
+        with disable():
+            reference = self.scorer.score(subset["prompt"], subset["actions"]).logprobs
+        self.scorer.clear_cache()
+        total = 0.0
+        for b, current in enumerate(subset["logprobs_base"]):
+            p = torch.tensor(current)
+            total += float((p.exp() * (p - reference[b, : len(current)])).sum())
+        totals = torch.tensor([total, float(len(rows))], dtype=torch.float64)
+        if self.args.world_size > 1:
+            totals = self.accelerator.reduce(totals.to(self.accelerator.device), reduction="sum").cpu()
+        return {"kl_to_base": float(totals[0] / totals[1])}
 
     # ------------------------------------------------------------------ Trainer hooks
     def training_step(self, model, inputs, num_items_in_batch=None):
