@@ -401,3 +401,15 @@ def test_a_fresh_run_moves_an_earlier_runs_trajectories_aside(tmp_path):
     assert len(aside) == 1
     kept = datasets.load_from_disk(str(aside[0] / "iteration-0000/rows"))
     assert kept["episode_id"] == old["episode_id"]   # nothing lost
+
+
+def test_bf16_autocast_update_and_scoring(tmp_path):
+    trainer = trainer_for(tmp_path, env="keydoor", reflector=KeyDoorHindsightReflector(), bf16=True,
+                          scoring_precision="bf16", eval_episodes=0)
+    lora_before, base_before = split_state(trainer.model)
+    trainer.train()
+    lora_after, base_after = split_state(trainer.model)
+    losses = [e["loss"] for e in trainer.state.log_history if "loss" in e]
+    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
+    assert any(not torch.equal(lora_before[n], lora_after[n]) for n in lora_before)
+    assert all(torch.equal(base_before[n], base_after[n]) for n in base_before)

@@ -215,6 +215,7 @@ class RICOLTrainer(Trainer):
         self._order: list[int] = []
         self._iteration_started: float | None = None
         self._eval_seconds = 0.0
+        self.evaluations: list[tuple[int, float]] = []   # (global step, greedy success rate)
         self._step_metrics: dict[str, list[float]] = {}
         self.skipped_nonfinite_steps = 0
 
@@ -536,6 +537,8 @@ class RICOLTrainer(Trainer):
         metrics = {f"{metric_key_prefix}_{k}": stats[k] for k in keep}
         metrics[f"{metric_key_prefix}_runtime"] = time.perf_counter() - started
         self._eval_seconds += metrics[f"{metric_key_prefix}_runtime"]
+        # kept apart from state.log_history, which train() starts afresh
+        self.evaluations.append((self.state.global_step, metrics[f"{metric_key_prefix}_success_rate"]))
         self.log(metrics)
         self.control = self.callback_handler.on_evaluate(self.args, self.state, self.control, metrics)
         return metrics
@@ -572,9 +575,8 @@ class RICOLTrainer(Trainer):
         # greedy evaluations (evaluate() with any prefix), placed at the environment steps that the
         # iterations finished by then had used
         finished = [0.0] + steps
-        evals = [(finished[min(e["step"] // self.args.updates_per_iteration, len(records))], v)
-                 for e in self.state.log_history for k, v in e.items()
-                 if k.startswith("eval") and k.endswith("success_rate")]
+        evals = [(finished[min(step // self.args.updates_per_iteration, len(records))], v)
+                 for step, v in self.evaluations]
         if evals:
             ax.plot([x for x, _ in evals], [v for _, v in evals], marker="s", linestyle="--", label="evaluation (greedy)")
         ax.set_xlabel("environment steps")
