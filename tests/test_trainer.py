@@ -413,3 +413,10 @@ def test_bf16_autocast_update_and_scoring(tmp_path):
     assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
     assert any(not torch.equal(lora_before[n], lora_after[n]) for n in lora_before)
     assert all(torch.equal(base_before[n], base_after[n]) for n in base_before)
+
+
+def test_an_unknown_environment_id_fails_at_construction_with_close_matches(tmp_path):
+    model, tokenizer = make_tiny_model()
+    with pytest.raises(ValueError, match="Did you mean: babyai/goto"):
+        RICOLTrainer(model, args=config(tmp_path), env="babyai/gotoo", reflector=BabyAIHindsightReflector(),
+                     processing_class=tokenizer)

@@ -35,6 +35,7 @@ import torch
 from transformers import PreTrainedModel, Trainer, TrainerCallback, set_seed
 
 from ..advantages import ricl_target, token_awr_weights
+from ..envs import make_env
 from ..losses import (
     action_set_kl,
     completion_token_logits,
@@ -75,6 +76,12 @@ class _Pacer(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict[str, int]:
         return {"micro_batch": index}
+
+
+def _specs(env: Any) -> list:
+    if env is None:
+        return []
+    return list(env) if isinstance(env, (list, tuple)) else [env]
 
 
 def _padded(values: list[list[float]], like: torch.Tensor) -> torch.Tensor:
@@ -183,6 +190,11 @@ class RICOLTrainer(Trainer):
         if hasattr(model, "add_model_tags"):
             model.add_model_tags(self._tag_names)
 
+        for spec in _specs(env) + _specs(eval_env):
+            if isinstance(spec, str):   # an unknown id fails here, with close matches, not mid-run
+                made = make_env(spec, **(args.env_kwargs or {}))
+                if hasattr(made, "close"):
+                    made.close()
         self.env = env
         self.eval_env = eval_env if eval_env is not None else env
         self.reflector = reflector
