@@ -306,6 +306,7 @@ def test_push_to_hub_uploads_adapter_and_model_card(tmp_path, fake_hub):
     assert "adapter_model.safetensors" in files and "adapter_config.json" in files
     card = files["README.md"].decode()
     assert "ricol" in card and "trl" in card and "Retrospective In-Context Learning" in card
+    assert not any(path.startswith(("trajectories", "reflections")) for path in files)
     assert not fake_hub.unhandled
 
 

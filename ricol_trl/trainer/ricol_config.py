@@ -82,6 +82,9 @@ class RICOLConfig(TrainingArguments):
             training.
         model_init_kwargs (`dict` or `None`): keyword arguments of ``from_pretrained`` when the model
             is given by id (``trust_remote_code`` stays off unless set here).
+        hub_push_trajectories (`bool`, defaults to `False`): ``push_to_hub`` also uploads
+            ``output_dir/trajectories`` and the reflection cache (by default only the adapter,
+            tokenizer, model card and learning curve go to the model repo).
 
     Defaults changed from ``TrainingArguments``: ``learning_rate=1e-4`` (LoRA),
     ``per_device_train_batch_size=4``, ``logging_steps=1``, ``save_strategy="no"``,
@@ -113,6 +116,7 @@ class RICOLConfig(TrainingArguments):
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
     model_init_kwargs: dict | None = field(default=None, metadata={"help": "from_pretrained keyword arguments."})
+    hub_push_trajectories: bool = field(default=False, metadata={"help": "push_to_hub also uploads trajectories."})
 
     # TrainingArguments defaults that suit RICOL
     learning_rate: float = field(default=1e-4, metadata={"help": "Initial AdamW learning rate (LoRA)."})

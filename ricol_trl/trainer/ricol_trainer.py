@@ -640,6 +640,31 @@ class RICOLTrainer(Trainer):
         os.makedirs(self.args.output_dir, exist_ok=True)
         Path(self.args.output_dir, "README.md").write_text("\n".join(lines))
 
+    def push_to_hub(self, *args, **kwargs):
+        """``Trainer.push_to_hub`` (adapter, tokenizer, model card), leaving out the trajectories and
+        the reflection cache unless ``hub_push_trajectories`` (a run's rows can be far larger than
+        its adapter; push them as a dataset with ``load_trajectories``/``push_to_hub`` instead)."""
+        if self.args.hub_push_trajectories:
+            return super().push_to_hub(*args, **kwargs)
+        import transformers.trainer as trainer_module
+
+        original = trainer_module.hf_api
+
+        class _Api:
+            def __getattr__(self, name):
+                return getattr(original(), name)
+
+            def upload_folder(self, **upload):
+                upload["ignore_patterns"] = list(upload.get("ignore_patterns") or []) + [
+                    "trajectories*", "reflections-*.jsonl"]
+                return original().upload_folder(**upload)
+
+        trainer_module.hf_api = lambda: _Api()
+        try:
+            return super().push_to_hub(*args, **kwargs)
+        finally:
+            trainer_module.hf_api = original
+
     def _save_checkpoint(self, model, trial):
         self.create_model_card()
         super()._save_checkpoint(model, trial)
