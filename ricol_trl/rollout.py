@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import random
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -178,6 +179,8 @@ def collect_rollouts(
     feedback_fn: Callable[[dict], str | None] | None = None,
     progress: bool = True,
     on_episode_end: Callable[[list[dict]], None] | None = None,
+    max_env_failures: int = 10,
+    failures: list | None = None,
 ) -> datasets.Dataset:
     """Play ``num_episodes`` episodes and return one dataset row per step.
 
@@ -201,6 +204,10 @@ def collect_rollouts(
             ``env``, ``observation``, ``history``, ``step``.
         progress: show a tqdm progress bar over episodes.
         on_episode_end: called with an episode's rows when it finishes (e.g. to stream to disk).
+        max_env_failures: an environment that raises in ``reset`` or ``step`` loses that episode
+            (its rows are dropped, a warning says why, the next episode takes its slot); more than
+            this many failures stop the rollout with a ``RuntimeError`` naming the last one.
+        failures: a list that receives ``(episode, seed, error text)`` for each dropped episode.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -222,20 +229,51 @@ def collect_rollouts(
     total_steps = 0
     rows_out: list[dict] = []
 
+    dropped: list = failures if failures is not None else []
+    spare_seed = (max(seeds) + 1) if seeds is not None and len(seeds) else seed + num_episodes
+
+    def fail(slot_index: int, episode: int, episode_seed, error: Exception) -> None:
+        nonlocal spare_seed, num_quota
+        dropped.append((episode, episode_seed, f"{type(error).__name__}: {error}"))
+        warnings.warn(f"episode {episode} (seed {episode_seed}) dropped: the environment raised "
+                      f"{type(error).__name__}: {error}")
+        broken = pool.pop((slot_index, episode % len(specs)), None)   # rebuilt for the next episode
+        if broken is not None and hasattr(broken, "close"):
+            try:
+                broken.close()
+            except Exception:
+                pass
+        if len(dropped) > max_env_failures:
+            raise RuntimeError(f"{len(dropped)} environment failures (more than max_env_failures="
+                               f"{max_env_failures}); last: {dropped[-1][2]}") from error
+        extra_seeds.append(spare_seed)       # a replacement episode keeps the quota
+        spare_seed += 1
+        num_quota += 1
+
+    extra_seeds: list[int] = []
+    num_quota = num_episodes
+
     def start(slot_index: int) -> _Slot | None:
         nonlocal next_episode
-        if next_episode >= num_episodes:
-            return None
-        episode = next_episode
-        next_episode += 1
-        kind = episode % len(specs)
-        key = (slot_index, kind)
-        if key not in pool:
-            pool[key] = _make(specs[kind], env_kwargs)
-        env = pool[key]
-        episode_seed = int(seeds[episode]) if seeds is not None else seed + episode
-        observation, info = env.reset(seed=episode_seed)
-        return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
+        while next_episode < num_quota:
+            episode = next_episode
+            next_episode += 1
+            kind = episode % len(specs)
+            key = (slot_index, kind)
+            if episode < num_episodes:
+                episode_seed = int(seeds[episode]) if seeds is not None else seed + episode
+            else:
+                episode_seed = extra_seeds[episode - num_episodes]
+            if key not in pool:   # a bad id or factory is a configuration error: it raises
+                pool[key] = _make(specs[kind], env_kwargs)
+            env = pool[key]
+            try:
+                observation, info = env.reset(seed=episode_seed)
+            except Exception as error:
+                fail(slot_index, episode, episode_seed, error)
+                continue
+            return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
+        return None
 
     bar = None
     if progress:
@@ -268,7 +306,12 @@ def collect_rollouts(
             for i, prompt, action_set, decision in zip(live, prompts, action_sets, decisions):
                 slot = slots[i]
                 text = decision.text
-                next_observation, reward, terminated, truncated, info = slot.env.step(text)
+                try:
+                    next_observation, reward, terminated, truncated, info = slot.env.step(text)
+                except Exception as error:
+                    fail(i, slot.episode, slot.seed, error)
+                    slots[i] = start(i)
+                    continue
                 step = len(slot.rows)
                 if max_episode_steps is not None and step + 1 >= max_episode_steps and not terminated:
                     truncated = True

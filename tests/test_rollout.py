@@ -213,3 +213,51 @@ def test_push_to_hub_and_load_back(babyai_rollout, fake_hub):
     assert not fake_hub.unhandled
     loaded = load_trajectories("user/goto-trajectories")
     assert loaded.to_list() == babyai_rollout.to_list()
+
+
+class _FlakyKeyDoor:
+    """A key-door env that raises in reset for some seeds and in step at a given step for others."""
+
+    def __init__(self, bad_reset=(), bad_step=()):
+        from ricol_trl.envs import make_env
+
+        self.inner = make_env("keydoor")
+        self.bad_reset, self.bad_step = set(bad_reset), set(bad_step)
+        self.seed, self.steps = None, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def reset(self, seed=None):
+        if seed in self.bad_reset:
+            raise OSError(f"simulator crashed at reset (seed {seed})")
+        self.seed, self.steps = seed, 0
+        return self.inner.reset(seed=seed)
+
+    def step(self, action):
+        self.steps += 1
+        if self.seed in self.bad_step and self.steps == 2:
+            raise RuntimeError("simulator crashed mid-episode")
+        return self.inner.step(action)
+
+
+def test_an_environment_that_raises_loses_only_that_episode():
+    failures = []
+    factory = lambda: _FlakyKeyDoor(bad_reset={1}, bad_step={3})  # noqa: E731
+    with pytest.warns(UserWarning, match="dropped"):
+        ds = collect_rollouts(RandomPolicy(seed=0), factory, num_episodes=5, num_envs=2, seed=0,
+                              max_episode_steps=4, progress=False, failures=failures)
+    assert sorted((e, s) for e, s, _ in failures) == [(1, 1), (3, 3)]
+    seeds = sorted(set(ds["seed"]))
+    assert 1 not in seeds and 3 not in seeds
+    assert len(seeds) == 5               # replacement episodes keep the quota
+    for rows in episodes(ds).values():   # no half episode of a failed env is kept
+        steps = [ds[r]["step"] for r in rows]
+        assert steps == list(range(len(steps)))
+        assert ds[rows[-1]]["terminated"] or ds[rows[-1]]["truncated"]
+
+
+def test_too_many_environment_failures_stop_with_a_clear_error():
+    factory = lambda: _FlakyKeyDoor(bad_reset=set(range(100)))  # noqa: E731
+    with pytest.warns(UserWarning), pytest.raises(RuntimeError, match="max_env_failures=2"):
+        collect_rollouts(RandomPolicy(seed=0), factory, num_episodes=3, num_envs=1, max_env_failures=2, progress=False)

@@ -421,3 +421,21 @@ def test_an_unknown_environment_id_fails_at_construction_with_close_matches(tmp_
     with pytest.raises(ValueError, match="Did you mean: babyai/goto"):
         RICOLTrainer(model, args=config(tmp_path), env="babyai/gotoo", reflector=BabyAIHindsightReflector(),
                      processing_class=tokenizer)
+
+
+class _BrokenReflector(KeyDoorHindsightReflector):
+    def reflect_views(self, views, sample=0):
+        raise ConnectionError("reflector endpoint refused the connection")
+
+
+def test_a_failing_reflector_costs_feedback_not_the_run(tmp_path):
+    trainer = trainer_for(tmp_path, env="keydoor", reflector=_BrokenReflector(), eval_episodes=0)
+    with pytest.warns(UserWarning, match="they get no feedback"):
+        trainer.train()
+    record = trainer.iteration_records()[0]
+    assert record["reflector_failures"] == record["env_steps"] and record["feedback_fraction"] == 0.0
+    rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
+    # no feedback: pi' = pi, so every advantage is zero and pi* = pi
+    assert all(abs(a) < 1e-6 for a in rows["advantage"])
+    losses = [e["loss"] for e in trainer.state.log_history if "loss" in e]
+    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))

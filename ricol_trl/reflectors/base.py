@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import threading
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -499,7 +500,13 @@ def reflect_dataset(
     try:
         for sample in range(num_samples):
             for start, chunk in _chunks(episodes, chunk_steps):
-                answers = reflector.reflect(chunk, sample=sample, cache=cache)
+                try:
+                    answers = reflector.reflect(chunk, sample=sample, cache=cache)
+                except Exception as error:  # a failing reflector costs feedback, never the run
+                    warnings.warn(f"reflector {reflector.name} failed on {sum(map(len, chunk))} steps "
+                                  f"({type(error).__name__}: {error}); they get no feedback")
+                    answers = [[Reflection(feedback=None, error=f"{type(error).__name__}: {error}") for _ in rows]
+                               for rows in chunk]
                 for offset, per_episode in enumerate(answers):
                     indices = order[start + offset]
                     for row_index, reflection in zip(indices, per_episode):

@@ -43,6 +43,9 @@ class RICOLConfig(TrainingArguments):
         rollout_seed (`int`, defaults to `0`): episode i of iteration k is reset with seed
             ``rollout_seed + k * episodes_per_iteration + i``.
         env_kwargs (`dict` or `None`): keyword arguments for environments given by id.
+        max_env_failures (`int`, defaults to `10`): an environment raising in ``reset``/``step``
+            loses that episode (logged as ``env_failures``, replaced by a new one); more failures
+            than this in one rollout stop the run with a clear error.
 
     Parameters of RICL (DESIGN.md section 1):
         advantage_estimator (`str`, defaults to `"ricl"`): ``"ricl"`` (log-ratio of the policy with
@@ -100,6 +103,7 @@ class RICOLConfig(TrainingArguments):
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
     rollout_seed: int = field(default=0, metadata={"help": "Base reset seed of the training episodes."})
     env_kwargs: dict | None = field(default=None, metadata={"help": "Keyword arguments of environments given by id."})
+    max_env_failures: int = field(default=10, metadata={"help": "Environment exceptions tolerated per rollout."})
     advantage_estimator: str = field(default="ricl", metadata={"help": f"One of {ADVANTAGE_ESTIMATORS}."})
     beta: float = field(default=1.0, metadata={"help": "KL temperature beta (> 0)."})
     alpha: float = field(default=0.5, metadata={"help": "Trust region alpha in [0, 1]."})
@@ -147,6 +151,8 @@ class RICOLConfig(TrainingArguments):
             check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         check(isinstance(self.history_window, int) and self.history_window >= 0,
               f"history_window must be an integer >= 0, got {self.history_window!r}")
+        check(isinstance(self.max_env_failures, int) and self.max_env_failures >= 0,
+              f"max_env_failures must be an integer >= 0, got {self.max_env_failures!r}")
         check(isinstance(self.eval_episodes, int) and self.eval_episodes >= 0,
               f"eval_episodes must be an integer >= 0, got {self.eval_episodes!r}")
         check(self.max_episode_steps is None or (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1),

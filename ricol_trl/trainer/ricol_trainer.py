@@ -230,6 +230,7 @@ class RICOLTrainer(Trainer):
         self.evaluations: list[tuple[int, float]] = []   # (global step, greedy success rate)
         self._step_metrics: dict[str, list[float]] = {}
         self.skipped_nonfinite_steps = 0
+        self._env_failures = 0
 
     # ------------------------------------------------------------------ the iteration
     def _iteration_path(self, iteration: int) -> Path:
@@ -244,12 +245,16 @@ class RICOLTrainer(Trainer):
         if not seeds:
             return datasets.Dataset.from_list([], features=FEATURES)
         policy = ScoringPolicy(self.scorer, seed=seed)
-        return collect_rollouts(
+        failures: list = []
+        data = collect_rollouts(
             policy, envs, num_episodes=len(seeds), num_envs=self.args.num_envs, seeds=seeds,
             history_window=self.args.history_window, greedy=greedy,
             max_episode_steps=self.args.max_episode_steps, episode_id_prefix=prefix,
             env_kwargs=self.args.env_kwargs, progress=not self.args.disable_tqdm,
+            max_env_failures=self.args.max_env_failures, failures=failures,
         )
+        self._env_failures = len(failures)
+        return data
 
     def _build_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict[str, float]]:
         """Collect, reflect, score and weight one iteration's rows; return them and timings."""
@@ -262,6 +267,7 @@ class RICOLTrainer(Trainer):
             if args.world_size > 1:
                 data = data.shard(args.world_size, args.process_index, contiguous=True)
             recorded_policy = False
+            self._env_failures = 0
         else:
             seeds = self._seeds(iteration, args.episodes_per_iteration, args.rollout_seed)
             data = self._rollout(self.env, seeds, greedy=False, prefix=f"it{iteration:04d}-r{args.process_index}-",
@@ -412,10 +418,11 @@ class RICOLTrainer(Trainer):
             sum(advantage), sum(a * a for a in advantage), len(advantage),
             sum(1 for f in feedback if any(f)), sum(data["reflector_errors"]) if has("reflector_errors") else 0,
             sum(data["log_z"]) if has("log_z") else 0.0, len(data["log_z"]) if has("log_z") else 0,
+            self._env_failures,
         ], dtype=torch.float64)
         if self.args.world_size > 1:
             totals = self.accelerator.reduce(totals.to(self.accelerator.device), reduction="sum").cpu()
-        (n_ep, wins, ret, steps, invalid, a_sum, a_sq, a_n, fb, errors, lz, lz_n) = totals.tolist()
+        (n_ep, wins, ret, steps, invalid, a_sum, a_sq, a_n, fb, errors, lz, lz_n, env_failures) = totals.tolist()
         a_mean = a_sum / a_n if a_n else 0.0
         return {
             "episodes": n_ep,
@@ -429,6 +436,7 @@ class RICOLTrainer(Trainer):
             "feedback_fraction": fb / steps if steps else 0.0,
             "reflector_failures": errors,
             "kl_base_to_icl": lz / lz_n if lz_n else 0.0,
+            "env_failures": env_failures,
         }
 
     KL_STATES = 32  # states per iteration on which the KL to the base policy is measured
