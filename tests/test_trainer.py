@@ -439,3 +439,18 @@ def test_a_failing_reflector_costs_feedback_not_the_run(tmp_path):
     assert all(abs(a) < 1e-6 for a in rows["advantage"])
     losses = [e["loss"] for e in trainer.state.log_history if "loss" in e]
     assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
+
+
+def test_a_read_only_output_dir_is_refused_before_any_work(tmp_path):
+    if os.geteuid() == 0:
+        # root ignores permission bits: use a path below a regular file instead
+        (tmp_path / "file").write_text("x")
+        folder = tmp_path / "file" / "out"
+    else:
+        folder = tmp_path / "ro"
+        folder.mkdir()
+        folder.chmod(0o500)
+    model, tokenizer = make_tiny_model()
+    with pytest.raises(PermissionError, match="is not writable"):
+        RICOLTrainer(model, args=config(tmp_path, output_dir=str(folder)), env="keydoor",
+                     reflector=KeyDoorHindsightReflector(), processing_class=tokenizer)

@@ -78,6 +78,18 @@ class _Pacer(torch.utils.data.Dataset):
         return {"micro_batch": index}
 
 
+def _check_writable(folder: str) -> None:
+    """Fail before any rollout when ``output_dir`` cannot take files (read-only, not a folder)."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        probe = Path(folder) / f".ricol-write-test-{os.getpid()}"
+        probe.write_bytes(b"ok")
+        probe.unlink()
+    except OSError as error:
+        raise PermissionError(f"output_dir {folder!r} is not writable ({error.strerror or error}); "
+                              "trajectories and checkpoints could not be saved") from None
+
+
 def _specs(env: Any) -> list:
     if env is None:
         return []
@@ -190,6 +202,7 @@ class RICOLTrainer(Trainer):
         if hasattr(model, "add_model_tags"):
             model.add_model_tags(self._tag_names)
 
+        _check_writable(args.output_dir)
         for spec in _specs(env) + _specs(eval_env):
             if isinstance(spec, str):   # an unknown id fails here, with close matches, not mid-run
                 made = make_env(spec, **(args.env_kwargs or {}))
