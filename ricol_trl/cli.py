@@ -92,6 +92,8 @@ def expert_reflector(env_id: str):
 
 
 def train_parser():
+    """The ``ricol-trl train`` parser: :class:`TrainScriptArguments` plus every
+    :class:`~ricol_trl.trainer.RICOLConfig` field, as ``transformers.HfArgumentParser`` flags."""
     from transformers import HfArgumentParser
 
     from .trainer import RICOLConfig

@@ -230,7 +230,10 @@ def collect_rollouts(
     rows_out: list[dict] = []
 
     dropped: list = failures if failures is not None else []
+    # a dropped episode is replaced by one more, on a seed no other episode of the call uses
     spare_seed = (max(seeds) + 1) if seeds is not None and len(seeds) else seed + num_episodes
+    extra_seeds: list[int] = []
+    num_quota = num_episodes
 
     def fail(slot_index: int, episode: int, episode_seed, error: Exception) -> None:
         nonlocal spare_seed, num_quota
@@ -249,9 +252,6 @@ def collect_rollouts(
         extra_seeds.append(spare_seed)       # a replacement episode keeps the quota
         spare_seed += 1
         num_quota += 1
-
-    extra_seeds: list[int] = []
-    num_quota = num_episodes
 
     def start(slot_index: int) -> _Slot | None:
         nonlocal next_episode

@@ -50,7 +50,7 @@ from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import ScoringPolicy, collect_rollouts
 from ..scoring import ActionScorer, encode_prompt
-from ..trajectories import FEATURES, episodes, validate_trajectories
+from ..trajectories import FEATURES, summarize, validate_trajectories
 from .ricol_config import RICOLConfig
 
 __all__ = ["RICOLTrainer"]
@@ -214,10 +214,9 @@ class RICOLTrainer(Trainer):
         self.trajectory_dataset = train_dataset
         # max_steps follows from the iterations; the pacer yields exactly that many micro-batches
         args.max_steps = args.num_iterations * args.updates_per_iteration
-        world = max(int(os.environ.get("WORLD_SIZE", "1")), 1)
-        per_step = args.per_device_train_batch_size * args.gradient_accumulation_steps * world
+        per_step = args.per_device_train_batch_size * args.gradient_accumulation_steps * args.world_size
         pacer = _Pacer(args.max_steps * per_step)
-        eval_pacer = _Pacer(1) if str(args.eval_strategy) not in ("no", "IntervalStrategy.NO") else None
+        eval_pacer = _Pacer(1) if args.eval_strategy != "no" else None
         args.remove_unused_columns = False  # the pacer's one column is not a model input
         super().__init__(
             model=model,
@@ -416,18 +415,18 @@ class RICOLTrainer(Trainer):
     def _metrics(self, data: datasets.Dataset) -> dict[str, float]:
         """Iteration metrics summed over processes: episodes, success, return, length, invalid
         actions, advantage mean/std, feedback coverage, reflector failures, KL(pi || pi')."""
-        groups = episodes(data) if len(data) else {}
-        rewards = data["reward"] if len(data) else []
-        success = data["episode_success"] if len(data) else []
+        # the per-process episode summary, turned back into sums so processes can be added up
+        summary = summarize(data)
+        n_episodes, steps = summary["episodes"], len(data)
         has = lambda name: len(data) and name in data.column_names  # noqa: E731
         advantage = data["advantage"] if has("advantage") else []
         feedback = data["feedback"] if has("feedback") else []
         totals = torch.tensor([
-            len(groups),
-            sum(success[rows[0]] for rows in groups.values()),
-            sum(sum(rewards[r] for r in rows) for rows in groups.values()),
-            len(data),
-            sum(1 for v in (data["valid_action"] if len(data) else []) if not v),
+            n_episodes,
+            summary["success_rate"] * n_episodes,
+            summary["mean_return"] * n_episodes,
+            steps,
+            summary["invalid_action_rate"] * steps,
             sum(advantage), sum(a * a for a in advantage), len(advantage),
             sum(1 for f in feedback if any(f)), sum(data["reflector_errors"]) if has("reflector_errors") else 0,
             sum(data["log_z"]) if has("log_z") else 0.0, len(data["log_z"]) if has("log_z") else 0,
