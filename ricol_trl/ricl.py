@@ -32,6 +32,8 @@ saved, inspected and reloaded):
 
 from __future__ import annotations
 
+import math
+
 from typing import Sequence
 
 import datasets
@@ -39,7 +41,7 @@ import torch
 
 from .advantages import monte_carlo_advantages, ricl_advantages, rwr_weights, token_ricl_advantages
 from .prompts import with_feedback
-from .scoring import ActionScorer
+from .scoring import ActionScorer, unusable_scores
 
 __all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS"]
 
@@ -72,6 +74,10 @@ def score_with_feedback(
             (the rollout's ``action_logprobs`` when the policy has not changed since it acted:
             a third less scoring). Only with ``token_level=False`` (the token terms need the
             base logits); ``token_logprobs_base`` is then left empty.
+
+    Scores holding NaN (a broken forward) never reach the advantages: a row whose log pi is
+    unusable keeps a uniform pi and pi' = pi, an unusable pi' sample counts as no feedback, and
+    the boolean column ``nonfinite_scores`` marks such rows (the trainer gives them zero weight).
     """
     if base_column is not None and token_level:
         raise ValueError("base_column needs token_level=False: the per-token terms need the base logits")
@@ -87,7 +93,8 @@ def score_with_feedback(
         raise ValueError("score_with_feedback needs a finite action set on every row (free-text rows have none)")
 
     columns: dict[str, list] = {name: [] for name in (
-        "logprobs_base", "logprobs_icl", "completion_ids", "token_logprobs_base", "token_delta", "token_log_z")}
+        "logprobs_base", "logprobs_icl", "completion_ids", "token_logprobs_base", "token_delta", "token_log_z",
+        "nonfinite_scores")}
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -118,24 +125,34 @@ def score_with_feedback(
                 k = keep[j]
                 width = len(action_sets[i])
                 base_lp = base.logprobs[j, :width]
+                broken = unusable_scores(base_lp)
+                if broken:   # no usable log pi: the row keeps a uniform pi and pi' = pi (zero advantage)
+                    base_lp = torch.full((width,), -math.log(width))
                 samples = max(len(feedbacks[i]), 1)
                 icl_lp = [base_lp] * samples
                 n_tokens = len(base.completion_ids[j][k])
                 deltas = [torch.zeros(n_tokens)] * samples
                 log_zs = [torch.zeros(n_tokens)] * samples
-                for s, n in by_row.get(j, []):
+                for s, n in by_row.get(j, []) if not broken else []:
+                    if unusable_scores(icl.logprobs[n, :width]):
+                        broken = True   # this sample's pi' is unusable: it counts as no feedback
+                        continue
                     icl_lp[s] = icl.logprobs[n, :width]
                     if token_level:
                         _, delta, log_z = token_ricl_advantages(
                             base.token_logits[j][k], icl.token_logits[n][k], torch.tensor(base.completion_ids[j][k])
                         )
-                        deltas[s], log_zs[s] = delta, log_z
+                        if bool(torch.isfinite(delta).all()) and bool(torch.isfinite(log_z).all()):
+                            deltas[s], log_zs[s] = delta, log_z
+                        else:
+                            broken = True
                 columns["logprobs_base"].append(base_lp.tolist())
                 columns["logprobs_icl"].append([lp.tolist() for lp in icl_lp])
                 columns["completion_ids"].append(base.completion_ids[j][k])
                 columns["token_logprobs_base"].append(base.token_logprobs[j][k].tolist() if base.token_logprobs else [])
                 columns["token_delta"].append([d.tolist() for d in deltas] if token_level else [])
                 columns["token_log_z"].append([z.tolist() for z in log_zs] if token_level else [])
+                columns["nonfinite_scores"].append(broken)
             if bar is not None:
                 bar.update(len(rows))
     finally:

@@ -25,9 +25,9 @@ from typing import Any, Callable, Sequence
 import datasets
 import torch
 
-from .envs import make_env, parse_action
+from .envs import make_env, parse_action, validate_action_set
 from .prompts import build_messages
-from .scoring import ActionScorer, encode_left_padded
+from .scoring import ActionScorer, encode_left_padded, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
 __all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "collect_rollouts", "RandomPolicy"]
@@ -46,6 +46,10 @@ class Decision:
 class ScoringPolicy:
     """Act by scoring every action of the finite action set (see :mod:`ricol_trl.scoring`).
 
+    Scores holding NaN (a broken forward, e.g. an overflow in low precision) never crash a
+    rollout: that decision is drawn uniformly, its recorded ``logprobs`` are the uniform ones, and
+    :attr:`nonfinite_fallbacks` counts it.
+
     Args:
         model: causal LM, or an :class:`~ricol_trl.scoring.ActionScorer` (then ``tokenizer`` and
             the scorer keywords are ignored).
@@ -62,6 +66,8 @@ class ScoringPolicy:
             model, tokenizer, temperature=temperature, **scorer_kwargs
         )
         self.generator = torch.Generator()
+        #: decisions taken uniformly because the scores held NaN (or no finite value)
+        self.nonfinite_fallbacks = 0
         if seed is not None:
             self.generator.manual_seed(seed)
         else:
@@ -75,6 +81,11 @@ class ScoringPolicy:
         decisions = []
         for b, action_set in enumerate(action_sets):
             logprobs = scores.logprobs[b, : len(action_set)]
+            if unusable_scores(logprobs):
+                # a broken forward (NaN/inf logits): act uniformly and record that distribution,
+                # so nothing downstream sees NaN; counted in nonfinite_fallbacks
+                self.nonfinite_fallbacks += 1
+                logprobs = torch.full((len(action_set),), -math.log(len(action_set)))
             if greedy:
                 index = int(torch.argmax(logprobs))
             else:
@@ -272,6 +283,11 @@ def collect_rollouts(
             except Exception as error:
                 fail(slot_index, episode, episode_seed, error)
                 continue
+            if env.actions:   # a malformed action set is the environment's bug, not a fault: raise
+                try:
+                    validate_action_set(list(env.actions))
+                except ValueError as error:
+                    raise ValueError(f"environment {getattr(env, 'env_id', type(env).__name__)}: {error}") from None
             return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
         return None
 

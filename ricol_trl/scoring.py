@@ -37,7 +37,7 @@ import torch
 
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
-    "pack_continuations", "attention_mask_for",
+    "pack_continuations", "attention_mask_for", "unusable_scores",
 ]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
@@ -71,6 +71,12 @@ class ActionScores:
     def probs(self) -> torch.Tensor:
         """``[B, K]`` probabilities over each action set."""
         return self.logprobs.exp()
+
+
+def unusable_scores(logprobs: torch.Tensor) -> bool:
+    """Whether log-probabilities over an action set cannot be used (a NaN, or no finite entry):
+    what a broken forward (e.g. an overflow in low precision) leaves."""
+    return bool(torch.isnan(logprobs).any()) or not bool(torch.isfinite(logprobs).any())
 
 
 def encode_prompt(tokenizer, prompt: Sequence[dict] | str | Sequence[int]) -> list[int]:

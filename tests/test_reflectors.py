@@ -4,11 +4,10 @@ scripted / noisy reflectors."""
 from __future__ import annotations
 
 import json
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from fake_openai import FakeOpenAI
 
 from ricol_trl.envs import make_env
 from ricol_trl.reflectors import (
@@ -308,83 +307,6 @@ def test_hf_reflector_samples_seeded_and_cached(tiny, keydoor_ds):
 # ---------------------------------------------------------------------------------------------
 # OpenAIReflector against a real HTTP server on 127.0.0.1
 # ---------------------------------------------------------------------------------------------
-
-
-class FakeOpenAI:
-    """An OpenAI-compatible chat-completions server with switchable failure modes."""
-
-    def __init__(self):
-        self.mode = "ok"
-        self.delay = 0.0
-        self.requests = []
-        self.attempts: dict[str, int] = {}
-        self.in_flight = 0
-        self.max_in_flight = 0
-        self.lock = threading.Lock()
-        fake = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args):
-                pass
-
-            def do_POST(self):
-                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                prompt = body["messages"][-1]["content"]
-                with fake.lock:
-                    fake.requests.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
-                    fake.attempts[prompt] = fake.attempts.get(prompt, 0) + 1
-                    attempt = fake.attempts[prompt]
-                    fake.in_flight += 1
-                    fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
-                done = False
-                try:
-                    time.sleep(fake.delay)
-                    if fake.mode == "slow":
-                        time.sleep(1.0)
-                    if fake.mode == "500" or (fake.mode == "429" and attempt == 1):
-                        code = 500 if fake.mode == "500" else 429
-                        payload = json.dumps({"error": {"message": f"echo {self.headers.get('Authorization')}"}}).encode()
-                        self.send_response(code)
-                        if code == 429:
-                            self.send_header("Retry-After", "0")
-                    elif fake.mode == "malformed":
-                        payload = b'{"choices": [ {"message": '
-                        self.send_response(200)
-                    else:
-                        step = prompt.split("At step ")[1].split(" ")[0]
-                        answer = f"Feedback: at step {step}, go left."
-                        payload = json.dumps(
-                            {"id": "x", "object": "chat.completion", "choices": [{"index": 0, "message": {"role": "assistant", "content": answer}}]}
-                        ).encode()
-                        self.send_response(200)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    # Leave the in-flight count before answering: once the client has the answer
-                    # it may send its next request before this thread gets the lock back.
-                    with fake.lock:
-                        fake.in_flight -= 1
-                    done = True
-                    self.end_headers()
-                    self.wfile.write(payload)
-                except (BrokenPipeError, ConnectionResetError):
-                    pass
-                finally:
-                    if not done:
-                        with fake.lock:
-                            fake.in_flight -= 1
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.server.daemon_threads = True
-        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/v1"
-        self.thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.server.shutdown()
-        self.server.server_close()
 
 
 KEY = "sk-test-secret-123"

@@ -430,7 +430,7 @@ class _BrokenReflector(KeyDoorHindsightReflector):
 
 def test_a_failing_reflector_costs_feedback_not_the_run(tmp_path):
     trainer = trainer_for(tmp_path, env="keydoor", reflector=_BrokenReflector(), eval_episodes=0)
-    with pytest.warns(UserWarning, match="they get no feedback"):
+    with pytest.warns(UserWarning, match="failed and get no feedback"):
         trainer.train()
     record = trainer.iteration_records()[0]
     assert record["reflector_failures"] == record["env_steps"] and record["feedback_fraction"] == 0.0

@@ -26,6 +26,7 @@ import json
 import os
 import threading
 import warnings
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -41,6 +42,7 @@ __all__ = [
     "hindsight_views",
     "reflect_dataset",
     "FEEDBACK_COLUMNS",
+    "MAX_RAW_CHARS",
 ]
 
 #: Columns :func:`reflect_dataset` adds (or replaces), with their ``datasets`` features.
@@ -361,15 +363,21 @@ class ReflectionCache:
             appenders never interleave within a line and an interrupted run loses at most the entry
             being written.
         fsync: also ``os.fsync`` after every entry (slower; survives power loss).
+        max_entries: keep at most this many entries in memory, forgetting the least recently used
+            (the file keeps them all; on load the most recent ones are kept). ``None``: no bound.
+            A long run's memory then stays flat while a resumed iteration still finds its own.
 
     Keys are sha256 hex digests from :meth:`make_key`; values are :class:`Reflection`. Only
     successful reflections (``error is None``) are stored by :meth:`Reflector.reflect`.
     """
 
-    def __init__(self, path: str | os.PathLike | None = None, fsync: bool = False):
+    def __init__(self, path: str | os.PathLike | None = None, fsync: bool = False, max_entries: int | None = None):
+        if max_entries is not None and max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1 or None, got {max_entries}")
         self.path = None if path is None else os.fspath(path)
         self.fsync = bool(fsync)
-        self._data: dict[str, Reflection] = {}
+        self.max_entries = max_entries
+        self._data: OrderedDict[str, Reflection] = OrderedDict()
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
@@ -383,16 +391,31 @@ class ReflectionCache:
         return hashlib.sha256(payload.encode("utf-8")).hexdigest()
 
     def _load(self) -> None:
-        with open(self.path, "r", encoding="utf-8") as handle:
+        with open(self.path, "rb") as handle:
+            size = handle.seek(0, os.SEEK_END)
+            if size:
+                handle.seek(size - 1)
+            ends_cleanly = size == 0 or handle.read(1) == b"\n"
+        if not ends_cleanly:   # an interrupted write: start the next entry on a line of its own
+            with open(self.path, "ab") as handle:
+                handle.write(b"\n")
+        with open(self.path, "r", encoding="utf-8", errors="replace") as handle:
             for line in handle:
                 line = line.strip()
                 if not line:
                     continue
                 try:
                     entry = json.loads(line)
-                    self._data[entry["key"]] = Reflection.from_dict(entry["reflection"])
+                    self._remember(entry["key"], Reflection.from_dict(entry["reflection"]))
                 except (ValueError, KeyError, TypeError):
                     continue  # a partial line from an interrupted write
+
+    def _remember(self, key: str, reflection: Reflection) -> None:
+        self._data[key] = reflection
+        self._data.move_to_end(key)
+        if self.max_entries is not None:
+            while len(self._data) > self.max_entries:
+                self._data.popitem(last=False)
 
     def get(self, key: str) -> Reflection | None:
         """The cached reflection for ``key``, or ``None`` (counts hits and misses)."""
@@ -401,13 +424,14 @@ class ReflectionCache:
             if hit is None:
                 self.misses += 1
                 return None
+            self._data.move_to_end(key)
             self.hits += 1
             return Reflection.from_dict(hit.to_dict())  # a copy: callers may mutate theirs
 
     def put(self, key: str, reflection: Reflection) -> None:
         """Store ``reflection`` under ``key`` (and append it to the file, if any)."""
         with self._lock:
-            self._data[key] = Reflection.from_dict(reflection.to_dict())
+            self._remember(key, Reflection.from_dict(reflection.to_dict()))
             if self.path is None:
                 return
             line = json.dumps({"key": key, "reflection": reflection.to_dict()}, ensure_ascii=False) + "\n"
@@ -447,6 +471,53 @@ def _chunks(episodes: list[list[dict]], max_steps: int) -> Iterable[tuple[int, l
         yield start, episodes[start:]
 
 
+#: Raw reflector answers longer than this are cut when stored (they are kept for inspection only).
+MAX_RAW_CHARS = 4000
+
+
+def _failed(chunk: list[list[dict]], reason: str) -> list[list[Reflection]]:
+    return [[Reflection(feedback=None, error=reason) for _ in rows] for rows in chunk]
+
+
+def _shape_error(answers: Any, chunk: list[list[dict]]) -> str | None:
+    """Why ``answers`` is not one :class:`Reflection` (with text or ``None`` feedback) per step."""
+    if not isinstance(answers, (list, tuple)) or len(answers) != len(chunk):
+        return f"answered {type(answers).__name__} of length {len(answers) if hasattr(answers, '__len__') else '?'} for {len(chunk)} episodes"
+    for per_episode, rows in zip(answers, chunk):
+        if not isinstance(per_episode, (list, tuple)) or len(per_episode) != len(rows):
+            return f"answered {len(per_episode) if hasattr(per_episode, '__len__') else '?'} reflections for an episode of {len(rows)} steps"
+        for reflection in per_episode:
+            if not isinstance(reflection, Reflection):
+                return f"answered a {type(reflection).__name__} instead of a Reflection"
+            if not isinstance(reflection.feedback, (str, type(None))) or not isinstance(reflection.raw, (str, type(None))):
+                return "answered feedback that is not text"
+    return None
+
+
+def _reflect_chunk(reflector, chunk: list[list[dict]], sample: int, cache, timeout: float | None) -> list[list[Reflection]]:
+    """``reflector.reflect`` on one chunk; a raise, a timeout or a malformed answer gives every
+    step of the chunk an error reflection (no feedback), never an exception."""
+    try:
+        if timeout is None:
+            answers = reflector.reflect(chunk, sample=sample, cache=cache)
+        else:
+            from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
+
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reflect")
+            try:
+                answers = pool.submit(reflector.reflect, chunk, sample=sample, cache=cache).result(timeout=timeout)
+            except FutureTimeout:
+                raise TimeoutError(f"no answer within {timeout:g} s") from None
+            finally:
+                pool.shutdown(wait=False)   # a hung call is left behind, not waited for
+    except Exception as error:  # a failing reflector costs feedback, never the run
+        return _failed(chunk, f"{type(error).__name__}: {error}")
+    problem = _shape_error(answers, chunk)
+    if problem is not None:
+        return _failed(chunk, f"malformed answer: {problem}")
+    return answers
+
+
 def reflect_dataset(
     dataset: datasets.Dataset,
     reflector: Reflector,
@@ -454,6 +525,8 @@ def reflect_dataset(
     cache: ReflectionCache | str | os.PathLike | None = None,
     progress: bool = True,
     chunk_steps: int = 256,
+    max_feedback_chars: int | None = None,
+    timeout: float | None = None,
 ) -> datasets.Dataset:
     """Reflect on every step of a trajectory dataset; return it with the feedback columns.
 
@@ -475,9 +548,29 @@ def reflect_dataset(
         cache: a :class:`ReflectionCache`, or a path for one (JSON lines); ``None``: no cache.
         progress: show a tqdm bar over steps.
         chunk_steps: about how many steps go to the reflector per call.
+        max_feedback_chars: the longest feedback that goes into a prompt (default
+            :data:`~ricol_trl.reflectors.prompting.DEFAULT_MAX_FEEDBACK_CHARS`, 300): longer text
+            is cut at its last sentence end (or word boundary, then ``"..."``), whatever the
+            reflector; raw answers are kept up to :data:`MAX_RAW_CHARS`.
+        timeout: seconds one call of ``reflector.reflect`` (one chunk) may take; past it the
+            chunk's steps get no feedback (counted in ``reflector_errors``) and the call is left to
+            finish in the background. ``None``: wait for ever (HTTP reflectors have their own
+            per-request timeout).
+
+    A reflector that raises, times out or answers in the wrong shape (not one
+    :class:`Reflection` per step) costs only the feedback of that chunk's steps: they get ``""``,
+    ``reflector_errors`` counts them and a warning says why. Feedback is data: it is only ever
+    inserted into prompts as text.
     """
+    from .prompting import DEFAULT_MAX_FEEDBACK_CHARS, _cut
+
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    max_feedback_chars = DEFAULT_MAX_FEEDBACK_CHARS if max_feedback_chars is None else int(max_feedback_chars)
+    if max_feedback_chars < 1:
+        raise ValueError(f"max_feedback_chars must be >= 1, got {max_feedback_chars}")
+    if timeout is not None and not timeout > 0:
+        raise ValueError(f"timeout must be > 0 seconds or None, got {timeout}")
     if not isinstance(reflector, Reflector) and not hasattr(reflector, "reflect"):
         raise TypeError(f"expected a Reflector, got {type(reflector).__name__}")
     if cache is not None and not isinstance(cache, ReflectionCache):
@@ -492,6 +585,7 @@ def reflect_dataset(
     raw = [[""] * num_samples for _ in range(n)]
     recommended = [[""] * num_samples for _ in range(n)]
     errors = [0] * n
+    first_error = None
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -500,25 +594,25 @@ def reflect_dataset(
     try:
         for sample in range(num_samples):
             for start, chunk in _chunks(episodes, chunk_steps):
-                try:
-                    answers = reflector.reflect(chunk, sample=sample, cache=cache)
-                except Exception as error:  # a failing reflector costs feedback, never the run
-                    warnings.warn(f"reflector {reflector.name} failed on {sum(map(len, chunk))} steps "
-                                  f"({type(error).__name__}: {error}); they get no feedback")
-                    answers = [[Reflection(feedback=None, error=f"{type(error).__name__}: {error}") for _ in rows]
-                               for rows in chunk]
+                answers = _reflect_chunk(reflector, chunk, sample, cache, timeout)
                 for offset, per_episode in enumerate(answers):
                     indices = order[start + offset]
                     for row_index, reflection in zip(indices, per_episode):
-                        feedback[row_index][sample] = reflection.feedback or ""
-                        raw[row_index][sample] = reflection.raw or ""
+                        text = reflection.feedback or ""
+                        feedback[row_index][sample] = _cut(text, max_feedback_chars) if text else ""
+                        raw[row_index][sample] = (reflection.raw or "")[:MAX_RAW_CHARS]
                         recommended[row_index][sample] = reflection.recommended_action or ""
                         errors[row_index] += int(reflection.error is not None)
+                        if reflection.error is not None and first_error is None:
+                            first_error = reflection.error
                 if bar is not None:
                     bar.update(sum(len(rows) for rows in chunk))
     finally:
         if bar is not None:
             bar.close()
+    if first_error is not None:
+        warnings.warn(f"reflector {reflector.name}: {sum(errors)} of {n * num_samples} step samples failed and get no "
+                      f"feedback (first error: {first_error})")
     present = [c for c in FEEDBACK_COLUMNS if c in dataset.column_names]
     out = dataset.remove_columns(present) if present else dataset
     values = {"feedback": feedback, "feedback_raw": raw, "feedback_action": recommended, "reflector_errors": errors}

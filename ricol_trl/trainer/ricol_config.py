@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass, field
 from typing import Any
@@ -57,6 +58,11 @@ class RICOLConfig(TrainingArguments):
             pi* ∝ pi^(1-alpha) pi'^alpha (0 keeps pi, 1 copies pi').
         num_feedback_samples (`int`, defaults to `1`): reflector samples per state; advantages
             are averaged over them.
+        max_feedback_chars (`int`, defaults to `300`): the longest feedback inserted into a prompt,
+            whatever the reflector answers (cut at a sentence end or word boundary).
+        reflector_timeout (`float` or `None`, defaults to `None`): seconds one reflector call (one
+            chunk of about 256 steps) may take before its steps get no feedback; ``None`` waits
+            (``OpenAIReflector`` has its own per-request ``timeout`` and retries).
         feedback_position (`str`, defaults to `"after_observation"`): where feedback goes in the
             prompt (see :mod:`ricol_trl.prompts`).
         monte_carlo_baseline (`str` or `None`, defaults to `"batch"`): baseline of the Monte-Carlo
@@ -83,11 +89,17 @@ class RICOLConfig(TrainingArguments):
             rollouts).
         learning_curve (`bool`, defaults to `True`): write ``output_dir/learning_curve.png`` after
             training.
+        min_free_disk_mb (`float`, defaults to `100`): an iteration does not start (clear error, no
+            work lost) unless ``output_dir``'s disk has this much free space, and at least twice
+            what the last iteration's rows plus the last checkpoint took.
         model_init_kwargs (`dict` or `None`): keyword arguments of ``from_pretrained`` when the model
             is given by id (``trust_remote_code`` stays off unless set here).
         hub_push_trajectories (`bool`, defaults to `False`): ``push_to_hub`` also uploads
             ``output_dir/trajectories`` and the reflection cache (by default only the adapter,
             tokenizer, model card and learning curve go to the model repo).
+
+    ``hub_token`` is never pickled (``training_args.bin`` in checkpoints holds ``None``); copies made
+    with :mod:`copy` keep it.
 
     Defaults changed from ``TrainingArguments``: ``learning_rate=1e-4`` (LoRA),
     ``per_device_train_batch_size=4``, ``logging_steps=1``, ``save_strategy="no"``,
@@ -108,6 +120,8 @@ class RICOLConfig(TrainingArguments):
     beta: float = field(default=1.0, metadata={"help": "KL temperature beta (> 0)."})
     alpha: float = field(default=0.5, metadata={"help": "Trust region alpha in [0, 1]."})
     num_feedback_samples: int = field(default=1, metadata={"help": "Reflector samples per state."})
+    max_feedback_chars: int = field(default=300, metadata={"help": "Longest feedback inserted into a prompt."})
+    reflector_timeout: float | None = field(default=None, metadata={"help": "Seconds per reflector call (None: no limit)."})
     feedback_position: str = field(default="after_observation", metadata={"help": f"One of {FEEDBACK_POSITIONS}."})
     monte_carlo_baseline: str | None = field(default="batch", metadata={"help": "'batch', 'state' or None."})
     loss_type: str = field(default="target", metadata={"help": f"One of {LOSS_TYPES}."})
@@ -119,6 +133,7 @@ class RICOLConfig(TrainingArguments):
     scoring_precision: str = field(default="fp32", metadata={"help": "'fp32' or 'bf16' scoring."})
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
+    min_free_disk_mb: float = field(default=100.0, metadata={"help": "Free disk space an iteration needs to start."})
     model_init_kwargs: dict | None = field(default=None, metadata={"help": "from_pretrained keyword arguments."})
     hub_push_trajectories: bool = field(default=False, metadata={"help": "push_to_hub also uploads trajectories."})
 
@@ -146,7 +161,7 @@ class RICOLConfig(TrainingArguments):
                 errors.append(message)
 
         for name in ("num_iterations", "episodes_per_iteration", "num_envs", "updates_per_iteration",
-                     "num_feedback_samples", "scoring_batch_size"):
+                     "num_feedback_samples", "scoring_batch_size", "max_feedback_chars"):
             value = getattr(self, name)
             check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         check(isinstance(self.history_window, int) and self.history_window >= 0,
@@ -157,6 +172,10 @@ class RICOLConfig(TrainingArguments):
               f"eval_episodes must be an integer >= 0, got {self.eval_episodes!r}")
         check(self.max_episode_steps is None or (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1),
               f"max_episode_steps must be None or an integer >= 1, got {self.max_episode_steps!r}")
+        check(self.reflector_timeout is None or (_number(self.reflector_timeout) and self.reflector_timeout > 0),
+              f"reflector_timeout must be None or > 0 seconds, got {self.reflector_timeout!r}")
+        check(_number(self.min_free_disk_mb) and self.min_free_disk_mb >= 0,
+              f"min_free_disk_mb must be >= 0, got {self.min_free_disk_mb!r}")
         check(_number(self.beta) and self.beta > 0, f"beta must be > 0, got {self.beta!r}")
         check(_number(self.alpha) and 0 <= self.alpha <= 1, f"alpha must lie in [0, 1], got {self.alpha!r}")
         check(_number(self.rollout_temperature) and self.rollout_temperature > 0,
@@ -180,6 +199,26 @@ class RICOLConfig(TrainingArguments):
         if errors:
             raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
         super().__post_init__()
+
+    # Checkpoints pickle the arguments (training_args.bin): the Hub token must not go with them.
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["hub_token"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def __copy__(self):
+        clone = type(self).__new__(type(self))
+        clone.__dict__.update(self.__dict__)
+        return clone
+
+    def __deepcopy__(self, memo):
+        clone = type(self).__new__(type(self))
+        memo[id(self)] = clone
+        clone.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items()})
+        return clone
 
 
 def _number(value: Any) -> bool:

@@ -21,6 +21,7 @@ the iteration it stopped in instead of collecting them again.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -53,7 +54,7 @@ from ..scoring import ActionScorer, encode_prompt
 from ..trajectories import FEATURES, summarize, validate_trajectories
 from .ricol_config import RICOLConfig
 
-__all__ = ["RICOLTrainer"]
+__all__ = ["RICOLTrainer", "last_complete_checkpoint"]
 
 PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
 CITATION = """@inproceedings{chen2025ricol,
@@ -76,6 +77,63 @@ class _Pacer(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict[str, int]:
         return {"micro_batch": index}
+
+
+_DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
+
+
+def _disk_failure(error: BaseException, folder: Path) -> str | None:
+    """What went wrong when ``error`` is a failed write to ``folder`` (full disk, read-only
+    folder, no permission), or ``None`` for any other error. torch's checkpoint writer reports a
+    full disk as a ``RuntimeError`` of its own ("unexpected pos ..."), not as ``OSError``."""
+    if isinstance(error, OSError) and error.errno in _DISK_ERRORS:
+        return error.strerror or str(error)
+    if isinstance(error, RuntimeError) and any(m in str(error) for m in ("inline_container", "PytorchStreamWriter", "unexpected pos")):
+        try:
+            free = shutil.disk_usage(folder if folder.exists() else folder.parent).free
+        except OSError:
+            free = None
+        if free is not None and free < 2**20:
+            return "No space left on device"
+        return f"torch could not write the file ({str(error).strip()[:120]})"
+    return None
+
+
+def _folder_bytes(folder: Path) -> int:
+    total = 0
+    for root, _, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.path.getsize(os.path.join(root, name))
+            except OSError:
+                pass
+    return total
+
+
+def _complete_checkpoint(folder: Path) -> bool:
+    """A checkpoint is complete when its ``trainer_state.json`` (the Trainer writes it last) parses."""
+    try:
+        return "global_step" in json.loads((folder / "trainer_state.json").read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
+    """The ``checkpoint-N`` folder of ``output_dir`` with the largest N whose save finished (one
+    cut short by a kill or a full disk, without a readable ``trainer_state.json``, is passed over)."""
+    folder = Path(output_dir)
+    if not folder.is_dir():
+        return None
+    found = []
+    for path in folder.glob("checkpoint-*"):
+        suffix = path.name[len("checkpoint-"):]
+        if path.is_dir() and suffix.isdigit():
+            found.append((int(suffix), path))
+    for _, path in sorted(found, reverse=True):
+        if _complete_checkpoint(path):
+            return path
+        warnings.warn(f"{path.name} is incomplete (its save was interrupted); passed over")
+    return None
 
 
 def _check_writable(folder: str) -> None:
@@ -106,6 +164,23 @@ def _padded(values: list[list[float]], like: torch.Tensor) -> torch.Tensor:
 
 def _collate_pacer(features: list[dict[str, int]]) -> dict[str, torch.Tensor]:
     return {"micro_batch": torch.tensor([f["micro_batch"] for f in features])}
+
+
+class _NonFiniteGradientGuard(TrainerCallback):
+    """Skip an optimizer step whose gradients hold NaN/inf: dropping every gradient (``grad =
+    None``) makes AdamW leave the weights and its moments untouched for that step."""
+
+    def __init__(self, trainer: "RICOLTrainer"):
+        self.trainer = trainer
+
+    def on_pre_optimizer_step(self, args, state, control, model=None, **kwargs):
+        grads = [p.grad for p in self.trainer.model.parameters() if p.requires_grad and p.grad is not None]
+        if grads and not all(bool(torch.isfinite(g).all()) for g in grads):
+            for p in self.trainer.model.parameters():
+                p.grad = None
+            self.trainer.skipped_nonfinite_updates += 1
+            warnings.warn(f"non-finite gradient at step {state.global_step}; optimizer step skipped")
+        return control
 
 
 class RICOLTrainer(Trainer):
@@ -241,8 +316,13 @@ class RICOLTrainer(Trainer):
         self._eval_seconds = 0.0
         self.evaluations: list[tuple[int, float]] = []   # (global step, greedy success rate)
         self._step_metrics: dict[str, list[float]] = {}
-        self.skipped_nonfinite_steps = 0
+        self.skipped_nonfinite_steps = 0      # micro-batches whose loss was NaN/inf
+        self.skipped_nonfinite_updates = 0    # optimizer steps whose gradient was NaN/inf
         self._env_failures = 0
+        self._nonfinite_fallbacks = 0
+        self._nonfinite_rows = 0
+        self._reflection_cache: ReflectionCache | None = None
+        self.add_callback(_NonFiniteGradientGuard(self))
 
     # ------------------------------------------------------------------ the iteration
     def _iteration_path(self, iteration: int) -> Path:
@@ -266,6 +346,7 @@ class RICOLTrainer(Trainer):
             max_env_failures=self.args.max_env_failures, failures=failures,
         )
         self._env_failures = len(failures)
+        self._nonfinite_fallbacks = policy.nonfinite_fallbacks
         return data
 
     def _build_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict[str, float]]:
@@ -279,7 +360,7 @@ class RICOLTrainer(Trainer):
             if args.world_size > 1:
                 data = data.shard(args.world_size, args.process_index, contiguous=True)
             recorded_policy = False
-            self._env_failures = 0
+            self._env_failures = self._nonfinite_fallbacks = 0
         else:
             seeds = self._seeds(iteration, args.episodes_per_iteration, args.rollout_seed)
             data = self._rollout(self.env, seeds, greedy=False, prefix=f"it{iteration:04d}-r{args.process_index}-",
@@ -290,9 +371,16 @@ class RICOLTrainer(Trainer):
         started = time.perf_counter()
         if args.advantage_estimator == "ricl" and len(data):
             if "feedback" not in data.column_names:
-                cache = ReflectionCache(Path(args.output_dir) / f"reflections-rank{args.process_index}.jsonl")
-                data = reflect_dataset(data, self.reflector, num_samples=args.num_feedback_samples, cache=cache,
-                                       progress=not args.disable_tqdm)
+                # loaded once (the file only grows during a run); in memory, room for a few
+                # iterations (or the whole offline dataset), so a long run's memory stays flat
+                room = max(self.REFLECTION_CACHE_ENTRIES, 2 * len(data) * args.num_feedback_samples)
+                if self._reflection_cache is None:
+                    self._reflection_cache = ReflectionCache(
+                        Path(args.output_dir) / f"reflections-rank{args.process_index}.jsonl", max_entries=room)
+                self._reflection_cache.max_entries = max(self._reflection_cache.max_entries, room)
+                data = reflect_dataset(data, self.reflector, num_samples=args.num_feedback_samples, cache=self._reflection_cache,
+                                       progress=not args.disable_tqdm, max_feedback_chars=args.max_feedback_chars,
+                                       timeout=args.reflector_timeout)
         times["time/reflect"] = time.perf_counter() - started
 
         started = time.perf_counter()
@@ -307,7 +395,18 @@ class RICOLTrainer(Trainer):
                     progress=not args.disable_tqdm, base_column="action_logprobs" if reuse else None,
                 )
             data = add_advantages(data, args.advantage_estimator, beta=args.beta, baseline=args.monte_carlo_baseline)
-            data = data.add_column(WEIGHTS_COLUMN, self._weights(data))
+            weights = self._weights(data)
+            # a row whose scores held NaN/inf trains with zero weight instead of a NaN loss
+            flagged = data["nonfinite_scores"] if "nonfinite_scores" in data.column_names else [False] * len(data)
+            broken = [r for r, w in enumerate(weights) if flagged[r] or not all(math.isfinite(v) for v in w)]
+            for r in broken:
+                weights[r] = [0.0] * len(weights[r])
+            self._nonfinite_rows = len(broken)
+            if broken:
+                warnings.warn(f"iteration {iteration}: {len(broken)} rows with non-finite scores get zero weight")
+            data = data.add_column(WEIGHTS_COLUMN, weights)
+        else:
+            self._nonfinite_rows = 0
         times["time/score"] = time.perf_counter() - started
         return data, times
 
@@ -347,12 +446,41 @@ class RICOLTrainer(Trainer):
         leaves either the whole iteration or nothing."""
         final = self._iteration_path(iteration)
         temporary = final.with_name(final.name + ".tmp")
-        if temporary.exists():
-            shutil.rmtree(temporary)
-        temporary.mkdir(parents=True)
-        data.save_to_disk(str(temporary / "rows"))
-        (temporary / "metrics.json").write_text(json.dumps(record, indent=2))
-        os.replace(temporary, final)
+        try:
+            if temporary.exists():
+                shutil.rmtree(temporary)
+            temporary.mkdir(parents=True)
+            data.save_to_disk(str(temporary / "rows"))
+            (temporary / "metrics.json").write_text(json.dumps(record, indent=2))
+            os.replace(temporary, final)
+        except (OSError, RuntimeError) as error:
+            shutil.rmtree(temporary, ignore_errors=True)   # free what the failed save took
+            problem = _disk_failure(error, final.parent)
+            if problem is None:
+                raise
+            raise RuntimeError(
+                f"could not save iteration {iteration}'s trajectories to {final.parent} ({problem}); "
+                f"the iterations saved before it and the checkpoints are intact: free space (or fix the folder) "
+                "and rerun with resume_from_checkpoint=True") from error
+
+    def _check_free_space(self, iteration: int) -> None:
+        """Refuse to start an iteration (before any rollout) when the disk cannot take what it
+        will write: its rows and a checkpoint, estimated as twice the last ones, and at least
+        ``min_free_disk_mb``."""
+        if not (self.args.save_trajectories or self.args.save_strategy != "no"):
+            return
+        previous = self._iteration_path(iteration - 1)
+        checkpoint = last_complete_checkpoint(self.args.output_dir) if self.args.save_strategy != "no" else None
+        estimate = 2 * ((_folder_bytes(previous) if previous.exists() else 0)
+                        + (_folder_bytes(checkpoint) if checkpoint is not None else 0))
+        needed = max(estimate, int(self.args.min_free_disk_mb * 2**20))
+        free = shutil.disk_usage(self.args.output_dir).free
+        if free < needed:
+            raise RuntimeError(
+                f"only {free / 2**20:.1f} MiB free under {self.args.output_dir}; iteration {iteration} needs about "
+                f"{needed / 2**20:.1f} MiB (its trajectories and checkpoints; min_free_disk_mb="
+                f"{self.args.min_free_disk_mb}). Nothing of this iteration was started: free space and rerun with "
+                "resume_from_checkpoint=True")
 
     def _load_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict] | None:
         path = self._iteration_path(iteration)
@@ -366,13 +494,17 @@ class RICOLTrainer(Trainer):
         if loaded is not None:
             data, record = loaded
         else:
+            self._check_free_space(iteration)
             data, times = self._build_iteration(iteration)
             record = {"iteration": iteration, **self._metrics(data), **self._kl_to_base(data), **times}
             if self.args.save_trajectories:
                 self._save_iteration(iteration, data, record)
         self._buffer = self._rows(data)
-        if not self._buffer:
+        if not len(data):
             raise RuntimeError(f"iteration {iteration} produced no training rows (every episode empty or dropped)")
+        if not self._buffer:
+            warnings.warn(f"iteration {iteration}: none of its {len(data)} steps can be trained on (every answer "
+                          "named no action); its updates are skipped")
         self._buffer_iteration = iteration
         generator = torch.Generator().manual_seed(self.args.seed + iteration)
         self._order = torch.randperm(len(self._buffer), generator=generator).tolist()
@@ -419,7 +551,7 @@ class RICOLTrainer(Trainer):
         summary = summarize(data)
         n_episodes, steps = summary["episodes"], len(data)
         has = lambda name: len(data) and name in data.column_names  # noqa: E731
-        advantage = data["advantage"] if has("advantage") else []
+        advantage = [a for a in data["advantage"] if math.isfinite(a)] if has("advantage") else []
         feedback = data["feedback"] if has("feedback") else []
         totals = torch.tensor([
             n_episodes,
@@ -430,11 +562,12 @@ class RICOLTrainer(Trainer):
             sum(advantage), sum(a * a for a in advantage), len(advantage),
             sum(1 for f in feedback if any(f)), sum(data["reflector_errors"]) if has("reflector_errors") else 0,
             sum(data["log_z"]) if has("log_z") else 0.0, len(data["log_z"]) if has("log_z") else 0,
-            self._env_failures,
+            self._env_failures, self._nonfinite_fallbacks, self._nonfinite_rows,
         ], dtype=torch.float64)
         if self.args.world_size > 1:
             totals = self.accelerator.reduce(totals.to(self.accelerator.device), reduction="sum").cpu()
-        (n_ep, wins, ret, steps, invalid, a_sum, a_sq, a_n, fb, errors, lz, lz_n, env_failures) = totals.tolist()
+        (n_ep, wins, ret, steps, invalid, a_sum, a_sq, a_n, fb, errors, lz, lz_n, env_failures, fallbacks,
+         nonfinite_rows) = totals.tolist()
         a_mean = a_sum / a_n if a_n else 0.0
         return {
             "episodes": n_ep,
@@ -449,8 +582,11 @@ class RICOLTrainer(Trainer):
             "reflector_failures": errors,
             "kl_base_to_icl": lz / lz_n if lz_n else 0.0,
             "env_failures": env_failures,
+            "nonfinite_fallbacks": fallbacks,
+            "nonfinite_rows": nonfinite_rows,
         }
 
+    REFLECTION_CACHE_ENTRIES = 20_000  # reflections kept in memory at least (the file keeps all)
     KL_STATES = 32  # states per iteration on which the KL to the base policy is measured
 
     def _kl_to_base(self, data: datasets.Dataset) -> dict[str, float]:
@@ -491,6 +627,9 @@ class RICOLTrainer(Trainer):
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         """The weighted NLL of :mod:`ricol_trl.losses` on the next micro-batch of states."""
+        if not self._buffer:   # nothing trainable this iteration: a zero loss keeps the step count
+            loss = sum((p * 0.0).sum() for p in model.parameters() if p.requires_grad)
+            return (loss, None) if return_outputs else loss
         rows = self._next_rows()
         temperature = self.args.rollout_temperature
         prompts = [r["prompt_ids"] for r in rows]
@@ -532,15 +671,40 @@ class RICOLTrainer(Trainer):
             self._step_metrics = {}
             if self.skipped_nonfinite_steps:
                 logs["skipped_nonfinite_steps"] = self.skipped_nonfinite_steps
+            if self.skipped_nonfinite_updates:
+                logs["skipped_nonfinite_updates"] = self.skipped_nonfinite_updates
         super().log(logs, start_time)
 
     def train(self, resume_from_checkpoint: str | bool | None = None, trial=None, ignore_keys_for_eval=None, **kwargs):
         """Run the RICOL iterations (see the module docstring); resumable from a checkpoint.
 
+        ``resume_from_checkpoint=True`` (or ``"true"``/``"last"``) takes the last *complete*
+        checkpoint of ``output_dir`` (:func:`last_complete_checkpoint`), or starts from step 0
+        keeping the saved trajectories when there is none yet: rerunning the same command after a
+        crash continues it. A path must be a complete checkpoint.
+
         A fresh run (no ``resume_from_checkpoint``) in an ``output_dir`` that already holds an
         earlier run's trajectories moves them aside to ``trajectories-previous-<time>`` (with a
         warning) instead of reusing or deleting them."""
-        if not resume_from_checkpoint and self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir()):
+        saved = self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir())
+        if isinstance(resume_from_checkpoint, str) and resume_from_checkpoint.lower() in ("true", "last"):
+            resume_from_checkpoint = True   # from the command line / YAML
+        if resume_from_checkpoint is True:
+            found = last_complete_checkpoint(self.args.output_dir)
+            if found is None:
+                # a kill before the first checkpoint: start at step 0, reusing any saved iteration
+                warnings.warn(f"no complete checkpoint in {self.args.output_dir}; starting from step 0"
+                              + (" with the saved trajectories" if saved else ""))
+            resume_from_checkpoint = str(found) if found is not None else None
+            keep = True
+        elif resume_from_checkpoint:
+            if not _complete_checkpoint(Path(resume_from_checkpoint)):
+                raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
+                                 "(no readable trainer_state.json); pass True to take the last complete one")
+            keep = True
+        else:
+            keep = False
+        if not keep and saved:
             if self.is_world_process_zero():
                 aside = self.trajectories_dir.with_name(f"trajectories-previous-{time.strftime('%Y%m%d-%H%M%S')}")
                 warnings.warn(f"{self.trajectories_dir} holds an earlier run's iterations; moved to {aside.name}")
@@ -686,5 +850,18 @@ class RICOLTrainer(Trainer):
             trainer_module.hf_api = original
 
     def _save_checkpoint(self, model, trial):
-        self.create_model_card()
-        super()._save_checkpoint(model, trial)
+        folder = Path(self._get_output_dir(trial=trial)) / f"checkpoint-{self.state.global_step}"
+        try:
+            self.create_model_card()
+            super()._save_checkpoint(model, trial)
+        except (OSError, RuntimeError) as error:
+            problem = _disk_failure(error, folder)
+            if problem is None:
+                raise
+            if self.is_world_process_zero() and folder.exists() and not _complete_checkpoint(folder):
+                shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
+            last = last_complete_checkpoint(self.args.output_dir)
+            raise RuntimeError(
+                f"could not write {folder.name} ({problem}); "
+                f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
+                "free space (or fix the folder) and rerun with resume_from_checkpoint=True") from error

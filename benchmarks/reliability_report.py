@@ -1,0 +1,79 @@
+"""The reliability table of docs/reliability.md, from the fault-injection suite itself.
+
+Runs ``tests/test_reliability.py`` (slow tests included) with every repeatable fault injected
+``--repeats`` times (``RICOL_FAULT_REPEATS``; seeds differ between repeats), collects what each
+test noted (``RICOL_FAULT_REPORT``: a "tried" line when a faulty run starts, a "survived" line with
+the rows lost when every check of it passed) and prints the table: fault, how injected, runs
+tried, survived, rows lost. Writes docs/benchmarks/reliability.json and, with ``--write-doc``,
+replaces the table between the markers in docs/reliability.md.
+
+    python benchmarks/reliability_report.py --repeats 3 --write-doc   # ~20 minutes on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "reliability.md"
+BEGIN, END = "<!-- reliability-table:begin -->", "<!-- reliability-table:end -->"
+
+
+def table(entries: list[dict]) -> list[dict]:
+    faults: dict[str, dict] = {}
+    for entry in entries:
+        row = faults.setdefault(entry["fault"], {"fault": entry["fault"], "how": "", "tried": 0, "survived": 0, "rows_lost": 0})
+        if entry["event"] == "tried":
+            row["tried"] += 1
+            row["how"] = entry["how"]
+        else:
+            row["survived"] += 1
+            row["rows_lost"] += entry["rows_lost"]
+    return list(faults.values())
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| fault | how injected | runs tried | survived | rows lost |", "|---|---|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['fault']} | {r['how']} | {r['tried']} | {r['survived']} | {r['rows_lost']} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--write-doc", action="store_true")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "benchmarks" / "reliability.json"))
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as folder:
+        report = Path(folder) / "faults.jsonl"
+        env = dict(os.environ, RICOL_FAULT_REPEATS=str(args.repeats), RICOL_FAULT_REPORT=str(report),
+                   HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
+        started = time.perf_counter()
+        result = subprocess.run([sys.executable, "-m", "pytest", "tests/test_reliability.py", "-q", "-p", "no:cacheprovider"],
+                                cwd=str(ROOT), env=env, capture_output=True, text=True)
+        seconds = time.perf_counter() - started
+        entries = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
+    summary = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else result.stderr[-500:]
+    rows = table(entries)
+    Path(args.out).write_text(json.dumps({"repeats": args.repeats, "pytest": summary, "seconds": round(seconds),
+                                          "faults": rows}, indent=2))
+    text = markdown(rows)
+    print(text)
+    print(f"\npytest: {summary} ({seconds:.0f} s)")
+    if args.write_doc:
+        doc = DOC.read_text()
+        start, end = doc.index(BEGIN) + len(BEGIN), doc.index(END)
+        DOC.write_text(doc[:start] + "\n" + text + "\n" + doc[end:])
+    sys.exit(result.returncode)
+
+
+if __name__ == "__main__":
+    main()
