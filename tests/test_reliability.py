@@ -368,21 +368,22 @@ def test_sigkill_at_a_point_of_the_iteration_then_resume(tmp_path, point, attemp
 @pytest.mark.slow
 @ATTEMPTS
 def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted):
-    tried("SIGKILL: random moment", "SIGKILL from the parent after a random 40-95% of an uninterrupted run's time")
+    tried("SIGKILL: random moment", "SIGKILL from the parent after a random 40-85% of an uninterrupted run's time")
     reference, seconds = uninterrupted(0)
     folder = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     process = subprocess.Popen([sys.executable, str(WORKER), str(folder)], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL, env=env, cwd=str(ROOT))
     # somewhere in the run: the first ~40% of its time is start-up (imports), which no kill can hurt
-    delay = random.Random(attempt).uniform(0.4, 0.95) * seconds
+    delay = random.Random(attempt).uniform(0.4, 0.85) * seconds
     try:
         process.wait(timeout=delay)
     except subprocess.TimeoutExpired:
         process.send_signal(signal.SIGKILL)
     process.wait()
+    assert process.returncode == -signal.SIGKILL   # killed before it finished
     lost = _resume_and_check(folder, reference, 0)
-    record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2), killed=process.returncode == -signal.SIGKILL)
+    record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2))
 
 
 # ================================================================================== disk faults
