@@ -7,7 +7,6 @@ import torch
 
 from ricol_trl.grpo import episode_prompts, episode_return_reward, make_rollout_func, play_conversations
 from ricol_trl.models import make_tiny_model
-from ricol_trl.scoring import encode_prompt
 
 
 def test_an_episode_is_one_completion_with_masked_observations():

@@ -244,7 +244,10 @@ def test_unmatched_free_text_actions_fall_back_and_get_no_weight(tmp_path, attem
     fresh, fresh_tokenizer = make_tiny_model()
     trainer = RICOLTrainer(fresh, args=config(tmp_path, loss_type="token_awr", eval_episodes=0), train_dataset=data,
                            reflector=KeyDoorHindsightReflector(), processing_class=fresh_tokenizer, peft_config=lora())
+    before = {n: p.detach().clone() for n, p in trainer.model.named_parameters() if "lora_" in n}
     trainer.train()
+    if all(i == -1 for i in data["action_index"]):   # nothing trainable: the optimizer steps are skipped
+        assert all(torch.equal(before[n], p.detach()) for n, p in trainer.model.named_parameters() if "lora_" in n)
     rows = saved_rows(tmp_path / "out")["iteration-0000"]
     assert len(rows) == len(data)
     assert all(w == [] for w, i in zip(rows["train_weights"], rows["action_index"]) if i == -1)
@@ -317,14 +320,18 @@ def uninterrupted(tmp_path_factory):
     return get
 
 
-def _resume_and_check(folder: Path, uninterrupted_dir: Path, seed: int) -> int:
-    """Snapshot what the killed run left, resume, and check nothing was lost, duplicated or
-    half-written; return the rows lost (asserted 0)."""
+def _snapshot(folder: Path) -> dict[str, tuple[str, int]]:
+    """The complete iterations a killed run left: name -> (content digest, rows)."""
     before = {}
     for path in sorted((folder / "trajectories").glob("iteration-*")) if (folder / "trajectories").exists() else []:
         if not path.name.endswith(".tmp"):
             before[path.name] = (_fingerprint(path), len(datasets.load_from_disk(str(path / "rows"))))
-    result = _worker(folder, "--resume", "--rollout-seed", str(seed))
+    return before
+
+
+def _check_resumed(folder: Path, before: dict, result: subprocess.CompletedProcess, uninterrupted_dir: Path) -> int:
+    """Check the resumed run lost, duplicated and half-wrote nothing and ended like the
+    uninterrupted one; return the rows lost (asserted 0)."""
     assert result.returncode == 0, result.stderr[-3000:]
     assert json.loads((folder / "done.json").read_text())["global_step"] == 6
     after = saved_rows(folder)
@@ -352,16 +359,41 @@ KILL_POINTS = {
 }
 
 
+@pytest.fixture(scope="module")
+def kill_runs(tmp_path_factory, uninterrupted):
+    """Every (point, attempt): the run killed there, then resumed -- two runs at a time (each is
+    single-threaded and the machine has two cores). ``runs[(point, attempt)]``: a future of
+    ``(folder, killed, snapshot before resuming, resumed)``; ``runs["reference", attempt]``: a
+    future of the uninterrupted run with that attempt's seed."""
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    first = Future()
+    first.set_result(uninterrupted(0))   # alone, so the random-moment test's timing is not inflated
+
+    def kill_then_resume(point: str, attempt: int):
+        seed = 100 * attempt
+        folder = tmp_path_factory.mktemp(f"kill-{point}-{attempt}") / "out"
+        killed = _worker(folder, "--kill-at", KILL_POINTS[point][1], "--rollout-seed", str(seed))
+        before = _snapshot(folder)
+        resumed = _worker(folder, "--resume", "--rollout-seed", str(seed))
+        return folder, killed, before, resumed
+
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="kill")
+    runs = {("reference", 0): first}
+    runs.update({("reference", a): pool.submit(uninterrupted, 100 * a) for a in range(1, REPEATS)})
+    runs.update({(point, a): pool.submit(kill_then_resume, point, a) for a in range(REPEATS) for point in KILL_POINTS})
+    yield runs
+    pool.shutdown(wait=True)
+
+
 @pytest.mark.slow
 @ATTEMPTS
 @pytest.mark.parametrize("point", list(KILL_POINTS))
-def test_sigkill_at_a_point_of_the_iteration_then_resume(tmp_path, point, attempt, uninterrupted):
+def test_sigkill_at_a_point_of_the_iteration_then_resume(point, attempt, kill_runs):
     tried(f"SIGKILL: {point}", KILL_POINTS[point][0])
-    seed = 100 * attempt
-    folder = tmp_path / "out"
-    killed = _worker(folder, "--kill-at", KILL_POINTS[point][1], "--rollout-seed", str(seed))
+    folder, killed, before, resumed = kill_runs[(point, attempt)].result()
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
-    lost = _resume_and_check(folder, uninterrupted(seed)[0], seed)
+    lost = _check_resumed(folder, before, resumed, kill_runs["reference", attempt].result()[0])
     record(f"SIGKILL: {point}", attempt, lost)
 
 
@@ -382,7 +414,8 @@ def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted
         process.send_signal(signal.SIGKILL)
     process.wait()
     assert process.returncode == -signal.SIGKILL   # killed before it finished
-    lost = _resume_and_check(folder, reference, 0)
+    before = _snapshot(folder)
+    lost = _check_resumed(folder, before, _worker(folder, "--resume"), reference)
     record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2))
 
 

@@ -167,17 +167,21 @@ def _collate_pacer(features: list[dict[str, int]]) -> dict[str, torch.Tensor]:
 
 
 class _NonFiniteGradientGuard(TrainerCallback):
-    """Skip an optimizer step whose gradients hold NaN/inf: dropping every gradient (``grad =
-    None``) makes AdamW leave the weights and its moments untouched for that step."""
+    """Skip an optimizer step whose gradients hold NaN/inf, or that has nothing to learn from (an
+    iteration without trainable rows): dropping every gradient (``grad = None``) makes AdamW
+    leave the weights and its moments untouched for that step."""
 
     def __init__(self, trainer: "RICOLTrainer"):
         self.trainer = trainer
 
     def on_pre_optimizer_step(self, args, state, control, model=None, **kwargs):
-        grads = [p.grad for p in self.trainer.model.parameters() if p.requires_grad and p.grad is not None]
-        if grads and not all(bool(torch.isfinite(g).all()) for g in grads):
-            for p in self.trainer.model.parameters():
+        params = list(self.trainer.model.parameters())
+        grads = [p.grad for p in params if p.requires_grad and p.grad is not None]
+        nonfinite = bool(grads) and not all(bool(torch.isfinite(g).all()) for g in grads)
+        if nonfinite or not self.trainer._buffer:
+            for p in params:
                 p.grad = None
+        if nonfinite:
             self.trainer.skipped_nonfinite_updates += 1
             warnings.warn(f"non-finite gradient at step {state.global_step}; optimizer step skipped")
         return control
@@ -504,7 +508,7 @@ class RICOLTrainer(Trainer):
             raise RuntimeError(f"iteration {iteration} produced no training rows (every episode empty or dropped)")
         if not self._buffer:
             warnings.warn(f"iteration {iteration}: none of its {len(data)} steps can be trained on (every answer "
-                          "named no action); its updates are skipped")
+                          "named no action); its optimizer steps are skipped")
         self._buffer_iteration = iteration
         generator = torch.Generator().manual_seed(self.args.seed + iteration)
         self._order = torch.randperm(len(self._buffer), generator=generator).tolist()
