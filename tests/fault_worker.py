@@ -16,8 +16,9 @@ occurrence of PHASE:
 * ``checkpoint`` -- a checkpoint save, after the weights and optimizer are written, with half of
   ``trainer_state.json`` on disk.
 
-``--resume`` runs ``train(resume_from_checkpoint=True)``. At the end the adapter is saved to
-``OUTPUT_DIR/final`` and ``OUTPUT_DIR/done.json`` records the step count.
+``--resume`` runs ``train(resume_from_checkpoint=True)``. ``OUTPUT_DIR.started`` is created when
+the set-up (imports, model, trainer) is done and training begins; at the end the adapter is saved
+to ``OUTPUT_DIR/final`` and ``OUTPUT_DIR/done.json`` records the step count.
 """
 
 from __future__ import annotations
@@ -171,6 +172,7 @@ def main(argv=None) -> None:
     trainer = RICOLTrainer(model, args=config, env=env_factory(killer), reflector=KillableReflector(killer),
                            processing_class=tokenizer,
                            peft_config=LoraConfig(r=4, lora_alpha=8, target_modules="all-linear", lora_dropout=0.0))
+    Path(str(args.output_dir) + ".started").touch()   # imports and set-up done: the run proper starts
     trainer.train(resume_from_checkpoint=True if args.resume else None)
     trainer.save_model(str(Path(args.output_dir) / "final"))
     Path(args.output_dir, "done.json").write_text(json.dumps({"global_step": trainer.state.global_step}))

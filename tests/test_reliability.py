@@ -303,17 +303,35 @@ def _fingerprint(folder: Path) -> str:
     return digest.hexdigest()
 
 
+def _started(folder: Path, process: subprocess.Popen, timeout: float = 300) -> float:
+    """Wait until the worker's set-up is done (its ``.started`` marker); return that moment."""
+    marker = Path(str(folder) + ".started")
+    deadline = time.monotonic() + timeout
+    while not marker.exists():
+        assert process.poll() is None, "the worker ended before it started training"
+        assert time.monotonic() < deadline, "the worker did not start training in time"
+        time.sleep(0.01)
+    return time.monotonic()
+
+
+def _popen_worker(folder: Path, *args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, str(WORKER), str(folder), *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env, cwd=str(ROOT))
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    """``get(seed) -> (folder, seconds)``: the uninterrupted run with that rollout seed (cached)."""
+    """``get(seed) -> (folder, seconds)``: the uninterrupted run with that rollout seed (cached),
+    and how long it trained (from the end of its set-up to its exit)."""
     runs = {}
 
     def get(seed: int):
         if seed not in runs:
             folder = tmp_path_factory.mktemp(f"uninterrupted-{seed}") / "out"
-            started = time.monotonic()
-            result = _worker(folder, "--rollout-seed", str(seed))
-            assert result.returncode == 0, result.stderr[-3000:]
+            process = _popen_worker(folder, "--rollout-seed", str(seed))
+            started = _started(folder, process)
+            assert process.wait(timeout=300) == 0
             runs[seed] = folder, time.monotonic() - started
         return runs[seed]
 
@@ -400,23 +418,25 @@ def test_sigkill_at_a_point_of_the_iteration_then_resume(point, attempt, kill_ru
 @pytest.mark.slow
 @ATTEMPTS
 def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted):
-    tried("SIGKILL: random moment", "SIGKILL from the parent after a random 40-85% of an uninterrupted run's time")
+    tried("SIGKILL: random moment", "SIGKILL from the parent at a random moment of the training (after set-up)")
     reference, seconds = uninterrupted(0)
-    folder = tmp_path / "out"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-    process = subprocess.Popen([sys.executable, str(WORKER), str(folder)], stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, env=env, cwd=str(ROOT))
-    # somewhere in the run: the first ~40% of its time is start-up (imports), which no kill can hurt
-    delay = random.Random(attempt).uniform(0.4, 0.85) * seconds
-    try:
-        process.wait(timeout=delay)
-    except subprocess.TimeoutExpired:
-        process.send_signal(signal.SIGKILL)
-    process.wait()
-    assert process.returncode == -signal.SIGKILL   # killed before it finished
+    fraction = random.Random(attempt).uniform(0.02, 0.9)
+    for retry in range(4):   # a run faster than the reference may finish first: try again, earlier
+        folder = tmp_path / f"out-{retry}"
+        process = _popen_worker(folder)
+        delay = fraction * seconds / 2 ** retry
+        started = _started(folder, process)
+        try:
+            process.wait(timeout=max(0.0, started + delay - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGKILL)
+        process.wait()
+        if process.returncode == -signal.SIGKILL:
+            break
+    assert process.returncode == -signal.SIGKILL   # the kill landed before the run finished
     before = _snapshot(folder)
     lost = _check_resumed(folder, before, _worker(folder, "--resume"), reference)
-    record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2))
+    record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2), of=round(seconds, 2))
 
 
 # ================================================================================== disk faults
