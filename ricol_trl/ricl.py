@@ -32,8 +32,6 @@ saved, inspected and reloaded):
 
 from __future__ import annotations
 
-import math
-
 from typing import Sequence
 
 import datasets
@@ -41,7 +39,7 @@ import torch
 
 from .advantages import monte_carlo_advantages, ricl_advantages, rwr_weights, token_ricl_advantages
 from .prompts import with_feedback
-from .scoring import ActionScorer, unusable_scores
+from .scoring import ActionScorer, uniform_logprobs, unusable_scores
 
 __all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS"]
 
@@ -127,7 +125,7 @@ def score_with_feedback(
                 base_lp = base.logprobs[j, :width]
                 broken = unusable_scores(base_lp)
                 if broken:   # no usable log pi: the row keeps a uniform pi and pi' = pi (zero advantage)
-                    base_lp = torch.full((width,), -math.log(width))
+                    base_lp = uniform_logprobs(width)
                 samples = max(len(feedbacks[i]), 1)
                 icl_lp = [base_lp] * samples
                 n_tokens = len(base.completion_ids[j][k])

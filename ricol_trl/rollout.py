@@ -16,7 +16,6 @@ Policies (anything with ``act(prompts, action_sets, greedy) -> list[Decision]``)
 
 from __future__ import annotations
 
-import math
 import random
 import warnings
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ import torch
 
 from .envs import make_env, parse_action, validate_action_set
 from .prompts import build_messages
-from .scoring import ActionScorer, encode_left_padded, unusable_scores
+from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
 __all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "collect_rollouts", "RandomPolicy"]
@@ -85,7 +84,7 @@ class ScoringPolicy:
                 # a broken forward (NaN/inf logits): act uniformly and record that distribution,
                 # so nothing downstream sees NaN; counted in nonfinite_fallbacks
                 self.nonfinite_fallbacks += 1
-                logprobs = torch.full((len(action_set),), -math.log(len(action_set)))
+                logprobs = uniform_logprobs(len(action_set))
             if greedy:
                 index = int(torch.argmax(logprobs))
             else:
@@ -104,7 +103,7 @@ class RandomPolicy:
         decisions = []
         for action_set in action_sets:
             index = self.rng.randrange(len(action_set))
-            decisions.append(Decision(action_set[index], index, [-math.log(len(action_set))] * len(action_set)))
+            decisions.append(Decision(action_set[index], index, uniform_logprobs(len(action_set)).tolist()))
         return decisions
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
@@ -37,7 +38,7 @@ import torch
 
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
-    "pack_continuations", "attention_mask_for", "unusable_scores",
+    "pack_continuations", "attention_mask_for", "unusable_scores", "uniform_logprobs",
 ]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
@@ -77,6 +78,11 @@ def unusable_scores(logprobs: torch.Tensor) -> bool:
     """Whether log-probabilities over an action set cannot be used (a NaN, or no finite entry):
     what a broken forward (e.g. an overflow in low precision) leaves."""
     return bool(torch.isnan(logprobs).any()) or not bool(torch.isfinite(logprobs).any())
+
+
+def uniform_logprobs(num_actions: int) -> torch.Tensor:
+    """log(1/K) for each of K actions: the uniform policy (the fallback for unusable scores)."""
+    return torch.full((num_actions,), -math.log(num_actions))
 
 
 def encode_prompt(tokenizer, prompt: Sequence[dict] | str | Sequence[int]) -> list[int]:

@@ -10,6 +10,7 @@ of docs/reliability.md come from ``python benchmarks/reliability_report.py``, wh
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -101,7 +102,7 @@ def test_reflector_endpoint_faults_cost_only_feedback(tmp_path, mode, attempt):
         reflector = OpenAIReflector(model="fake", base_url=refused_url() if mode == "refused" else server.url,
                                     api_key="sk-test", max_retries=1, backoff=0.01, timeout=0.3 if mode == "hang" else 5)
         trainer = trainer_for(tmp_path, env="keydoor", reflector=reflector, eval_episodes=0, rollout_seed=attempt)
-        with pytest.warns() if REFLECTOR_FAULTS[mode][1] == "all" else _no_check():
+        with pytest.warns() if REFLECTOR_FAULTS[mode][1] == "all" else contextlib.nullcontext():
             trainer.train()
     record_ = trainer.iteration_records()[0]
     rows = saved_rows(tmp_path / "out")["iteration-0000"]
@@ -120,14 +121,6 @@ def test_reflector_endpoint_faults_cost_only_feedback(tmp_path, mode, attempt):
         attempts = 1 if mode == "malformed" else 2
         assert reflector.stats["failures"] == steps and reflector.stats["requests"] == attempts * steps
     record(f"reflector endpoint: {mode}", attempt, 0)
-
-
-class _no_check:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 class _OddReflector(KeyDoorHindsightReflector):
@@ -169,7 +162,7 @@ def test_python_reflector_faults_cost_only_feedback(tmp_path, fault, attempt):
     trainer = trainer_for(tmp_path, env="keydoor", reflector=_OddReflector(fault), eval_episodes=0,
                           rollout_seed=attempt, reflector_timeout=0.5)
     started = time.monotonic()
-    with pytest.warns() if fault != "enormous" else _no_check():
+    with pytest.warns() if fault != "enormous" else contextlib.nullcontext():
         trainer.train()
     record_ = trainer.iteration_records()[0]
     rows = saved_rows(tmp_path / "out")["iteration-0000"]

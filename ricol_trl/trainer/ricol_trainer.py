@@ -175,9 +175,10 @@ class _NonFiniteGradientGuard(TrainerCallback):
         self.trainer = trainer
 
     def on_pre_optimizer_step(self, args, state, control, model=None, **kwargs):
-        params = list(self.trainer.model.parameters())
-        grads = [p.grad for p in params if p.requires_grad and p.grad is not None]
-        nonfinite = bool(grads) and not all(bool(torch.isfinite(g).all()) for g in grads)
+        params = [p for p in self.trainer.model.parameters() if p.requires_grad]
+        grads = [p.grad for p in params if p.grad is not None]
+        # one reduction, one host sync, however many adapter tensors
+        nonfinite = bool(grads) and not bool(torch.stack([torch.isfinite(g).all() for g in grads]).all())
         if nonfinite or not self.trainer._buffer:
             for p in params:
                 p.grad = None
@@ -693,6 +694,7 @@ class RICOLTrainer(Trainer):
         saved = self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir())
         if isinstance(resume_from_checkpoint, str) and resume_from_checkpoint.lower() in ("true", "last"):
             resume_from_checkpoint = True   # from the command line / YAML
+        resuming = bool(resume_from_checkpoint)
         if resume_from_checkpoint is True:
             found = last_complete_checkpoint(self.args.output_dir)
             if found is None:
@@ -700,15 +702,10 @@ class RICOLTrainer(Trainer):
                 warnings.warn(f"no complete checkpoint in {self.args.output_dir}; starting from step 0"
                               + (" with the saved trajectories" if saved else ""))
             resume_from_checkpoint = str(found) if found is not None else None
-            keep = True
-        elif resume_from_checkpoint:
-            if not _complete_checkpoint(Path(resume_from_checkpoint)):
-                raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
-                                 "(no readable trainer_state.json); pass True to take the last complete one")
-            keep = True
-        else:
-            keep = False
-        if not keep and saved:
+        elif resuming and not _complete_checkpoint(Path(resume_from_checkpoint)):
+            raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
+                             "(no readable trainer_state.json); pass True to take the last complete one")
+        if not resuming and saved:
             if self.is_world_process_zero():
                 aside = self.trajectories_dir.with_name(f"trajectories-previous-{time.strftime('%Y%m%d-%H%M%S')}")
                 warnings.warn(f"{self.trajectories_dir} holds an earlier run's iterations; moved to {aside.name}")
