@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from .durability import durable_replace
+
 __all__ = [
     "DEFAULT_MODEL_NAME",
     "default_cache_dir",
@@ -102,8 +104,8 @@ def load_default_model(
             tokenizer.save_pretrained(staging)
             if folder.exists():  # a concurrent conversion won the race
                 shutil.rmtree(staging)
-            else:
-                os.replace(staging, folder)
+            else:   # whole or absent, across a power loss too
+                durable_replace(staging, folder)
         finally:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)

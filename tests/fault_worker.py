@@ -16,7 +16,10 @@ occurrence of PHASE:
 * ``checkpoint`` -- a checkpoint save, after the weights and optimizer are written, with half of
   ``trainer_state.json`` on disk.
 
-``--resume`` runs ``train(resume_from_checkpoint=True)``. ``OUTPUT_DIR.started`` is created when
+``--resume`` runs ``train(resume_from_checkpoint=True)``. ``--power-log STORE`` journals every fsync
+under OUTPUT_DIR into STORE (:mod:`power_loss`), so the SIGKILL can stand for a power cut: the
+folder a power loss would leave is then rebuilt from STORE. ``--no-durable`` turns
+``durable_saves`` off (the journal then shows what is lost without the fsyncs). ``OUTPUT_DIR.started`` is created when
 the set-up (imports, model, trainer) is done and training begins; at the end the adapter is saved
 to ``OUTPUT_DIR/final`` and ``OUTPUT_DIR/done.json`` records the step count.
 """
@@ -159,7 +162,14 @@ def main(argv=None) -> None:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--rollout-seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--power-log", default=None)
+    parser.add_argument("--no-durable", action="store_true")
     args = parser.parse_args(argv)
+    if args.power_log:
+        from power_loss import FsyncJournal
+
+        os.makedirs(args.output_dir, exist_ok=True)
+        FsyncJournal(args.output_dir, args.power_log).install()
     killer = _Killer(args.kill_at)
     install(killer)
     model, tokenizer = make_tiny_model(seed=0)
@@ -168,6 +178,7 @@ def main(argv=None) -> None:
         updates_per_iteration=2, max_episode_steps=6, per_device_train_batch_size=2, learning_rate=5e-3,
         save_strategy="steps", save_steps=1, eval_strategy="no", learning_curve=False, disable_tqdm=True,
         use_cpu=True, seed=0, rollout_seed=args.rollout_seed, report_to="none", min_free_disk_mb=0,
+        durable_saves=not args.no_durable,
     )
     trainer = RICOLTrainer(model, args=config, env=env_factory(killer), reflector=KillableReflector(killer),
                            processing_class=tokenizer,

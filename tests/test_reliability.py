@@ -432,6 +432,92 @@ def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted
     record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2), of=round(seconds, 2))
 
 
+# ================================================================================== power loss
+def test_the_power_loss_image_keeps_only_what_was_synced(tmp_path):
+    """The simulated power loss itself: unsynced data comes back empty, an unsynced name is undone."""
+    from power_loss import FsyncJournal, power_loss_image
+
+    from ricol_trl.durability import durable_replace
+
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "old.txt").write_text("old")                     # there before: durable
+    journal = FsyncJournal(root, tmp_path / "journal")
+    journal.install()
+    try:
+        (root / "unsynced.txt").write_text("never synced")
+        with open(root / "synced.txt", "w") as handle:
+            handle.write("synced")
+            handle.flush()
+            os.fsync(handle.fileno())
+        staging = root / "folder.tmp"
+        (staging / "inner").mkdir(parents=True)
+        (staging / "inner" / "rows.bin").write_bytes(b"x" * 5000)
+        durable_replace(staging, root / "folder")              # syncs root: the three names above count
+        with open(root / "old.txt.tmp", "w") as handle:        # synced data, rename never synced
+            handle.write("new")
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(root / "old.txt.tmp", root / "old.txt")
+    finally:
+        journal.uninstall()
+    image = power_loss_image(tmp_path / "journal", tmp_path / "image")
+    assert (root / "old.txt").read_text() == "new" and (root / "unsynced.txt").read_text() == "never synced"
+    # old.txt.tmp was named after the last sync of root: it never existed, as far as the disk knows
+    assert sorted(p.name for p in image.iterdir()) == ["folder", "old.txt", "synced.txt", "unsynced.txt"]
+    assert (image / "unsynced.txt").read_bytes() == b""       # named durably, data lost
+    assert (image / "synced.txt").read_text() == "synced"
+    assert (image / "folder" / "inner" / "rows.bin").read_bytes() == b"x" * 5000
+    assert (image / "old.txt").read_text() == "old"           # the rename was undone
+
+
+POWER_POINTS = {
+    "rows": ("power cut after iteration 1's rows are written, before the rename", "trajectories:2"),
+    "checkpoint": ("power cut with checkpoint-3's trainer_state.json half written", "checkpoint:3"),
+    "train": ("power cut inside the loss of optimizer step 4 (iterations 0-1 and checkpoints 1-3 saved)", "train:4"),
+}
+
+
+def _power_cut(tmp_path: Path, point: str, seed: int, *flags: str) -> tuple[Path, dict, Path]:
+    """Run the worker with its fsyncs journalled until the kill at ``point`` (the power cut);
+    return the real folder, the iterations saved in it by then, and the folder a power loss
+    would have left."""
+    from power_loss import power_loss_image
+
+    folder, journal = tmp_path / "out", tmp_path / "fsync-journal"
+    killed = _worker(folder, "--kill-at", POWER_POINTS[point][1], "--rollout-seed", str(seed), "--power-log",
+                     str(journal), *flags)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    return folder, _snapshot(folder), power_loss_image(journal, tmp_path / "after-power-loss" / "out")
+
+
+@pytest.mark.slow
+@ATTEMPTS
+@pytest.mark.parametrize("point", list(POWER_POINTS))
+def test_power_loss_then_resume(tmp_path, point, attempt, uninterrupted):
+    tried(f"power loss: {point}", POWER_POINTS[point][0] + "; only fsynced data kept (tests/power_loss.py)")
+    seed = 100 * attempt
+    _, saved, image = _power_cut(tmp_path, point, seed)
+    survived = _snapshot(image)   # every iteration folder in the image loads and validates
+    assert saved and set(survived) == set(saved), (sorted(saved), sorted(survived))   # every finished save survived
+    lost = sum(n for name, (digest, n) in saved.items() if survived[name][0] != digest)
+    assert lost == 0
+    resumed = _worker(image, "--resume", "--rollout-seed", str(seed))
+    assert "no complete checkpoint" not in resumed.stderr   # it resumed from a surviving checkpoint
+    lost += _check_resumed(image, survived, resumed, uninterrupted(seed)[0])
+    record(f"power loss: {point}", attempt, lost)
+
+
+@pytest.mark.slow
+def test_without_fsync_a_power_loss_loses_the_saved_rows(tmp_path, uninterrupted):
+    """The control: with ``durable_saves=False`` the same power cut loses iterations that had been
+    saved (renamed into place), so the test above would see a missing fsync."""
+    _, saved, image = _power_cut(tmp_path, "train", 0, "--no-durable")
+    assert sorted(saved) == ["iteration-0000", "iteration-0001"]
+    survived = _snapshot(image) if (image / "trajectories").exists() else {}
+    assert not survived   # nothing was synced: every saved iteration is gone
+
+
 # ================================================================================== disk faults
 def _mount_namespace_available() -> bool:
     probe = subprocess.run(["unshare", "--mount", "--map-root-user", "sh", "-c",

@@ -32,6 +32,7 @@ from typing import Any, Iterable, Sequence
 
 import datasets
 
+from ..durability import fsync_dir, fsync_file
 from ..trajectories import episodes as _episode_rows
 
 __all__ = [
@@ -445,6 +446,14 @@ class ReflectionCache:
                     os.fsync(fd)
             finally:
                 os.close(fd)
+
+    def sync(self) -> None:
+        """Make every entry appended so far durable (``fsync`` of the file and its folder): one
+        call per batch of entries costs what ``fsync=True`` costs per entry."""
+        with self._lock:
+            if self.path is not None and os.path.exists(self.path):
+                fsync_file(self.path)
+                fsync_dir(os.path.dirname(os.path.abspath(self.path)))
 
     def __contains__(self, key: str) -> bool:
         return key in self._data

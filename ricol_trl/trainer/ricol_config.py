@@ -172,6 +172,11 @@ class RICOLConfig(TrainingArguments):
         min_free_disk_mb (`float`, defaults to `100`): an iteration does not start (clear error, no
             work lost) unless ``output_dir``'s disk has this much free space, and at least twice
             what the last iteration's rows plus the last checkpoint took.
+        durable_saves (`bool`, defaults to `True`): fsync every save a resume relies on (an
+            iteration's rows and metrics, checkpoints, the reflection cache once per iteration)
+            before and after its rename, so a power loss leaves each save whole or absent, never
+            a renamed folder of empty files (:mod:`ricol_trl.durability`; cost in
+            docs/reliability.md). ``False`` skips the fsyncs (a kill is still survived).
         model_init_kwargs (`dict` or `None`): keyword arguments of ``from_pretrained`` when the model
             is given by id (``trust_remote_code`` stays off unless set here).
         hub_push_trajectories (`bool`, defaults to `False`): ``push_to_hub`` also uploads
@@ -229,6 +234,7 @@ class RICOLConfig(TrainingArguments):
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
     min_free_disk_mb: float = field(default=100.0, metadata={"help": "Free disk space an iteration needs to start."})
+    durable_saves: bool = field(default=True, metadata={"help": "fsync saves so they survive power loss."})
     model_init_kwargs: dict | None = field(default=None, metadata={"help": "from_pretrained keyword arguments."})
     hub_push_trajectories: bool = field(default=False, metadata={"help": "push_to_hub also uploads trajectories."})
 

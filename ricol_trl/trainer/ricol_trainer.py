@@ -37,8 +37,10 @@ from typing import Any
 import datasets
 import torch
 from transformers import PreTrainedModel, Trainer, TrainerCallback, set_seed
+from transformers.trainer_utils import rotate_checkpoints
 
 from ..advantages import expert_target, ricl_target, tilted_target, token_awr_weights
+from ..durability import durable_replace, fsync_dir, fsync_file, fsync_tree, write_text_durably
 from ..envs import make_env
 from ..losses import (
     action_set_kl,
@@ -69,6 +71,8 @@ CITATION = """@inproceedings{chen2025ricol,
 }"""
 WEIGHTS_COLUMN = "train_weights"
 TEACHER_FILE = "teacher_logprobs.pt"   # an iteration's self-distillation teacher, beside its rows
+TRAINER_STATE = "trainer_state.json"   # the Trainer writes it last into a checkpoint
+CHECKPOINT_MANIFEST = "checkpoint_manifest.json"   # RICOLTrainer's, after the Trainer's files
 
 
 class _Pacer(torch.utils.data.Dataset):
@@ -115,17 +119,44 @@ def _folder_bytes(folder: Path) -> int:
     return total
 
 
-def _complete_checkpoint(folder: Path) -> bool:
-    """A checkpoint is complete when its ``trainer_state.json`` (the Trainer writes it last) parses."""
+def _complete_checkpoint(folder: Path, manifest_required: bool = False) -> bool:
+    """A checkpoint is complete when its ``trainer_state.json`` (the Trainer writes it last)
+    parses and, where it has one, every file of its :data:`CHECKPOINT_MANIFEST` is there with the
+    size recorded (a power loss can leave files empty that a kill would have left whole).
+    ``manifest_required``: one without a manifest counts as cut short (its run writes them)."""
     try:
-        return "global_step" in json.loads((folder / "trainer_state.json").read_text())
+        if "global_step" not in json.loads((folder / TRAINER_STATE).read_text()):
+            return False
     except (OSError, ValueError):
         return False
+    try:
+        files = json.loads((folder / CHECKPOINT_MANIFEST).read_text())["files"]
+    except FileNotFoundError:
+        return not manifest_required
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    try:
+        return all((folder / name).stat().st_size == size for name, size in files.items())
+    except OSError:
+        return False
+
+
+def _write_checkpoint_manifest(folder: Path, durable: bool) -> None:
+    """Record every file of the finished checkpoint ``folder`` and its size (written last)."""
+    files = {str(path.relative_to(folder)): path.stat().st_size
+             for path in sorted(folder.rglob("*")) if path.is_file() and path.name != CHECKPOINT_MANIFEST}
+    text = json.dumps({"files": files}, indent=1)
+    if durable:
+        write_text_durably(folder / CHECKPOINT_MANIFEST, text)
+    else:
+        (folder / CHECKPOINT_MANIFEST).write_text(text)
 
 
 def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
     """The ``checkpoint-N`` folder of ``output_dir`` with the largest N whose save finished (one
-    cut short by a kill or a full disk, without a readable ``trainer_state.json``, is passed over)."""
+    cut short by a kill, a full disk or a power loss -- no readable ``trainer_state.json``, or a
+    file not matching its manifest -- is passed over). Where any checkpoint of the folder has a
+    manifest (RICOLTrainer writes one last), one without it is passed over too."""
     folder = Path(output_dir)
     if not folder.is_dir():
         return None
@@ -134,8 +165,9 @@ def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
         suffix = path.name[len("checkpoint-"):]
         if path.is_dir() and suffix.isdigit():
             found.append((int(suffix), path))
+    manifests = any((path / CHECKPOINT_MANIFEST).exists() for _, path in found)
     for _, path in sorted(found, reverse=True):
-        if _complete_checkpoint(path):
+        if _complete_checkpoint(path, manifest_required=manifests):
             return path
         warnings.warn(f"{path.name} is incomplete (its save was interrupted); passed over")
     return None
@@ -517,6 +549,8 @@ class RICOLTrainer(Trainer):
                 data = reflect_dataset(data, self.reflector, num_samples=args.num_feedback_samples, cache=self._reflection_cache,
                                        progress=not args.disable_tqdm, max_feedback_chars=args.max_feedback_chars,
                                        timeout=args.reflector_timeout)
+                if args.durable_saves:   # a resumed run re-reads these answers instead of asking again
+                    self._reflection_cache.sync()
         times["time/reflect"] = time.perf_counter() - started
 
         started = time.perf_counter()
@@ -622,7 +656,10 @@ class RICOLTrainer(Trainer):
             if self._teacher is not None:
                 _save_teacher(self._teacher, temporary / TEACHER_FILE)
             (temporary / "metrics.json").write_text(json.dumps(record, indent=2))
-            os.replace(temporary, final)
+            if self.args.durable_saves:   # whole or absent after a power loss, not only after a kill
+                durable_replace(temporary, final)
+            else:
+                os.replace(temporary, final)
         except (OSError, RuntimeError) as error:
             shutil.rmtree(temporary, ignore_errors=True)   # free what the failed save took
             problem = _disk_failure(error, final.parent)
@@ -742,9 +779,12 @@ class RICOLTrainer(Trainer):
             record.setdefault("time/train", elapsed)
             if "fit/kl_target_after" not in record:
                 record.update(self._fit_after())
-            temporary = path.with_suffix(".json.tmp")
-            temporary.write_text(json.dumps(record, indent=2))
-            os.replace(temporary, path)
+            if self.args.durable_saves:
+                write_text_durably(path, json.dumps(record, indent=2))
+            else:
+                temporary = path.with_suffix(".json.tmp")
+                temporary.write_text(json.dumps(record, indent=2))
+                os.replace(temporary, path)
         self._iteration_started = None
 
     def _rows(self, data: datasets.Dataset) -> list[dict]:
@@ -1230,10 +1270,22 @@ class RICOLTrainer(Trainer):
             trainer_module.hf_api = original
 
     def _save_checkpoint(self, model, trial):
-        folder = Path(self._get_output_dir(trial=trial)) / f"checkpoint-{self.state.global_step}"
+        run_dir = Path(self._get_output_dir(trial=trial))
+        folder = run_dir / f"checkpoint-{self.state.global_step}"
+        limit = self.args.save_total_limit
         try:
             self.create_model_card()
-            super()._save_checkpoint(model, trial)
+            # the Trainer deletes older checkpoints (save_total_limit) right after writing this one:
+            # that waits here until this one is durable and sealed by its manifest
+            self.args.save_total_limit = None
+            try:
+                super()._save_checkpoint(model, trial)
+            finally:
+                self.args.save_total_limit = limit
+            self._seal_checkpoint(folder)
+            if limit is not None and self.args.should_save:
+                rotate_checkpoints(output_dir=str(run_dir), save_total_limit=limit,
+                                   best_model_checkpoint=self.state.best_model_checkpoint, use_mtime=True)
         except (OSError, RuntimeError) as error:
             problem = _disk_failure(error, folder)
             if problem is None:
@@ -1245,3 +1297,20 @@ class RICOLTrainer(Trainer):
                 f"could not write {folder.name} ({problem}); "
                 f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
                 "free space (or fix the folder) and rerun with resume_from_checkpoint=True") from error
+
+    def _seal_checkpoint(self, folder: Path) -> None:
+        """Make the checkpoint just written durable (every process syncs its own RNG file, the
+        main one everything, ``trainer_state.json`` last), then write its manifest: a checkpoint
+        counts as complete only with it (:func:`last_complete_checkpoint`)."""
+        durable = self.args.durable_saves
+        if durable and not self.args.should_save:
+            own = folder / f"rng_state_{self.args.process_index}.pth"
+            if own.is_file():
+                fsync_file(own)
+        self.accelerator.wait_for_everyone()   # every process's files are in the folder
+        if self.args.should_save:
+            if durable:
+                fsync_tree(folder, last=TRAINER_STATE)
+            _write_checkpoint_manifest(folder, durable)
+            if durable:
+                fsync_dir(folder.parent)
