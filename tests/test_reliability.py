@@ -179,6 +179,67 @@ def test_python_reflector_faults_cost_only_feedback(tmp_path, fault, attempt):
 
 
 # =================================================================================== policy faults
+class _StuckReflector(KeyDoorHindsightReflector):
+    """Every call hangs: for ever, or (``release`` given) until the test releases it."""
+
+    def __init__(self, release=None):
+        super().__init__()
+        self.release = release
+
+    def reflect_views(self, views, sample=0):
+        if self.release is None:
+            time.sleep(3600)
+        else:
+            self.release.wait(120)
+        return super().reflect_views(views, sample)
+
+
+def _live_reflector_workers() -> tuple[int, int]:
+    """(worker processes, threads) of reflector calls alive in this process."""
+    import multiprocessing
+    import threading
+
+    processes = [p for p in multiprocessing.active_children() if p.name == "ricol-reflector"]
+    threads = [t for t in threading.enumerate() if t.name == "ricol-reflector" and t.is_alive()]
+    return len(processes), len(threads)
+
+
+@ATTEMPTS
+def test_hung_reflector_calls_leave_a_bounded_number_of_live_workers(attempt):
+    import threading
+
+    from ricol_trl.reflectors.workers import MAX_ABANDONED_THREADS
+
+    tried("Python reflector: hung for ever", "every reflect_views call sleeps for ever; timeout 0.3 s, 6+ calls, "
+          "in worker processes and in threads")
+    data = collect_rollouts(RandomPolicy(seed=attempt), "keydoor", num_episodes=8, num_envs=4, seed=attempt,
+                            max_episode_steps=4, progress=False)
+    chunks = len(set(data["episode_id"]))   # chunk_steps=4 and episodes of <= 4 steps: about one call each
+    assert chunks >= 6 and _live_reflector_workers() == (0, 0)
+    # processes: each hung call's worker is killed, the next call forks a fresh one
+    started = time.monotonic()
+    with pytest.warns(UserWarning, match="worker process was stopped"):
+        out = reflect_dataset(data, _StuckReflector(), progress=False, chunk_steps=4, timeout=0.3, worker="process")
+    assert sum(out["reflector_errors"]) == len(data) and not any(f[0] for f in out["feedback"])
+    assert _live_reflector_workers() == (0, 0)
+    assert time.monotonic() - started < chunks * 0.3 + 20
+    # threads cannot be killed: at most MAX_ABANDONED_THREADS run on, later calls fail at once
+    release = threading.Event()
+    try:
+        with pytest.warns(UserWarning, match="failed and get no feedback"):
+            out = reflect_dataset(data, _StuckReflector(release), progress=False, chunk_steps=4, timeout=0.3,
+                                  worker="thread")
+        assert sum(out["reflector_errors"]) == len(data)
+        assert _live_reflector_workers() == (0, MAX_ABANDONED_THREADS)
+    finally:
+        release.set()
+    deadline = time.monotonic() + 30
+    while _live_reflector_workers() != (0, 0) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _live_reflector_workers() == (0, 0)   # released, the abandoned calls end
+    record("Python reflector: hung for ever", attempt, 0)
+
+
 def _nan_on_first_row(model):
     """Make the LM head's output NaN for the first sequence of every forward."""
 
@@ -697,6 +758,7 @@ def test_the_package_never_evaluates_text_or_runs_a_shell():
 @pytest.mark.parametrize("field,value,message", [
     ("max_feedback_chars", 0, "max_feedback_chars must be an integer >= 1"),
     ("reflector_timeout", 0, "reflector_timeout must be None or > 0"),
+    ("reflector_worker", "fork", "reflector_worker must be one of"),
     ("min_free_disk_mb", -1, "min_free_disk_mb must be >= 0"),
     ("episodes_per_iteration", 0, "episodes_per_iteration must be an integer >= 1"),
     ("loss_type", "dpo", "loss_type must be one of ('target', 'token_awr', 'self_distill')"),

@@ -34,6 +34,7 @@ import datasets
 
 from ..durability import fsync_dir, fsync_file
 from ..trajectories import episodes as _episode_rows
+from .workers import RemoteReflectorError, make_runner
 
 __all__ = [
     "Reflection",
@@ -264,10 +265,14 @@ class Reflector:
         deterministic: whether the same input always gives the same answer. For non-deterministic
             (sampling) reflectors the sample index is part of the cache key, so ``num_samples``
             draws are cached separately; deterministic ones answer every sample the same.
+        runs_in_process: whether a call with a time limit may run in a forked worker process that
+            is killed at the limit (:mod:`ricol_trl.reflectors.workers`): true for pure-Python
+            reflectors; false for those holding a model or an event loop, which run in a thread.
     """
 
     name: str = "reflector"
     deterministic: bool = True
+    runs_in_process: bool = True
 
     def fingerprint(self) -> str:
         """A string identifying this reflector and its configuration (no secrets)."""
@@ -504,22 +509,18 @@ def _shape_error(answers: Any, chunk: list[list[dict]]) -> str | None:
     return None
 
 
-def _reflect_chunk(reflector, chunk: list[list[dict]], sample: int, cache, timeout: float | None) -> list[list[Reflection]]:
-    """``reflector.reflect`` on one chunk; a raise, a timeout or a malformed answer gives every
-    step of the chunk an error reflection (no feedback), never an exception."""
+def _reflect_chunk(reflector, chunk: list[list[dict]], sample: int, cache, timeout: float | None,
+                   runner=None) -> list[list[Reflection]]:
+    """``reflector.reflect`` on one chunk (through ``runner`` when there is a time limit); a raise,
+    a timeout or a malformed answer gives every step of the chunk an error reflection (no
+    feedback), never an exception."""
     try:
-        if timeout is None:
+        if runner is None:
             answers = reflector.reflect(chunk, sample=sample, cache=cache)
         else:
-            from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
-
-            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reflect")
-            try:
-                answers = pool.submit(reflector.reflect, chunk, sample=sample, cache=cache).result(timeout=timeout)
-            except FutureTimeout:
-                raise TimeoutError(f"no answer within {timeout:g} s") from None
-            finally:
-                pool.shutdown(wait=False)   # a hung call is left behind, not waited for
+            answers = runner(chunk, sample, timeout)
+    except RemoteReflectorError as error:   # already "Type: message" from the worker
+        return _failed(chunk, str(error))
     except Exception as error:  # a failing reflector costs feedback, never the run
         return _failed(chunk, f"{type(error).__name__}: {error}")
     problem = _shape_error(answers, chunk)
@@ -537,6 +538,7 @@ def reflect_dataset(
     chunk_steps: int = 256,
     max_feedback_chars: int | None = None,
     timeout: float | None = None,
+    worker: str = "auto",
 ) -> datasets.Dataset:
     """Reflect on every step of a trajectory dataset; return it with the feedback columns.
 
@@ -566,9 +568,14 @@ def reflect_dataset(
             is cut at its last sentence end (or word boundary, then ``"..."``), whatever the
             reflector; raw answers are kept up to :data:`MAX_RAW_CHARS`.
         timeout: seconds one call of ``reflector.reflect`` (one chunk) may take; past it the
-            chunk's steps get no feedback (counted in ``reflector_errors``) and the call is left to
-            finish in the background. ``None``: wait for ever (HTTP reflectors have their own
-            per-request timeout).
+            chunk's steps get no feedback (counted in ``reflector_errors``) and the call is
+            stopped (``worker``). ``None``: wait for ever, in this thread (HTTP reflectors have
+            their own per-request timeout).
+        worker: where calls with a ``timeout`` run (:mod:`ricol_trl.reflectors.workers`):
+            ``"process"`` (a forked worker, killed at the time limit), ``"thread"`` (abandoned
+            at the limit; at most :data:`~ricol_trl.reflectors.workers.MAX_ABANDONED_THREADS`
+            alive, then calls fail at once), or ``"auto"`` (the process on Linux unless the
+            reflector's ``runs_in_process`` is false).
 
     A reflector that raises, times out or answers in the wrong shape (not one
     :class:`Reflection` per step) costs only the feedback of that chunk's steps: they get ``""``,
@@ -605,10 +612,11 @@ def reflect_dataset(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n * num_samples, desc=f"reflect ({reflector.name})", unit="step")
+    runner = make_runner(reflector, cache, worker) if timeout is not None else None
     try:
         for sample in range(num_samples):
             for start, chunk in _chunks(episodes, chunk_steps):
-                answers = _reflect_chunk(reflector, chunk, sample, cache, timeout)
+                answers = _reflect_chunk(reflector, chunk, sample, cache, timeout, runner)
                 for offset, per_episode in enumerate(answers):
                     indices = order[start + offset]
                     for row_index, reflection in zip(indices, per_episode):
@@ -624,6 +632,8 @@ def reflect_dataset(
                 if bar is not None:
                     bar.update(sum(len(rows) for rows in chunk))
     finally:
+        if runner is not None:
+            runner.close()
         if bar is not None:
             bar.close()
     if first_error is not None:

@@ -49,6 +49,8 @@ class HFReflector(PromptedReflector):
     :attr:`Reflection.raw`; :func:`~ricol_trl.reflectors.parse_feedback` extracts the feedback.
     """
 
+    runs_in_process = False   # a model must not be forked mid-use: with a time limit it runs in a thread
+
     def __init__(
         self,
         model: Any = None,

@@ -84,6 +84,8 @@ class OpenAIReflector(PromptedReflector):
     up on).
     """
 
+    runs_in_process = False   # its client and event loop must not be forked: with a time limit it runs in a thread
+
     def __init__(
         self,
         model: str,

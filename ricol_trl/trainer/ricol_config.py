@@ -13,6 +13,7 @@ from ..advantages import GIGPO_MODES
 from ..losses import DISTILLATION_MODES, LOSS_TYPES
 from ..prompts import FEEDBACK_POSITIONS
 from ..ricl import ESTIMATORS, GIGPO_ANCHORS
+from ..reflectors.workers import WORKERS
 
 __all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
 
@@ -89,6 +90,11 @@ class RICOLConfig(TrainingArguments):
         reflector_timeout (`float` or `None`, defaults to `None`): seconds one reflector call (one
             chunk of about 256 steps) may take before its steps get no feedback; ``None`` waits
             (``OpenAIReflector`` has its own per-request ``timeout`` and retries).
+        reflector_worker (`str`, defaults to `"auto"`): where reflector calls with a
+            ``reflector_timeout`` run, so a hung one is stopped: ``"process"`` (a forked worker
+            process, killed at the timeout), ``"thread"`` (abandoned at the timeout; at most 4
+            alive, then calls fail at once), ``"auto"`` (the process on Linux for pure-Python
+            reflectors, a thread for ``HFReflector`` and ``OpenAIReflector``).
         feedback_position (`str`, defaults to `"after_observation"`): where feedback goes in the
             prompt (see :mod:`ricol_trl.prompts`).
         monte_carlo_baseline (`str` or `None`, defaults to `"batch"`): baseline of the Monte-Carlo
@@ -209,6 +215,7 @@ class RICOLConfig(TrainingArguments):
     num_feedback_samples: int = field(default=1, metadata={"help": "Reflector samples per state."})
     max_feedback_chars: int = field(default=300, metadata={"help": "Longest feedback inserted into a prompt."})
     reflector_timeout: float | None = field(default=None, metadata={"help": "Seconds per reflector call (None: no limit)."})
+    reflector_worker: str = field(default="auto", metadata={"help": f"Where timed reflector calls run: one of {WORKERS}."})
     feedback_position: str = field(default="after_observation", metadata={"help": f"One of {FEEDBACK_POSITIONS}."})
     monte_carlo_baseline: str | None = field(default="batch", metadata={"help": "'batch', 'state' or None."})
     group_size: int = field(default=4, metadata={"help": "gigpo: episodes per reset seed (a divisor of episodes_per_iteration)."})
@@ -282,6 +289,7 @@ class RICOLConfig(TrainingArguments):
               f"max_episode_steps must be None or an integer >= 1, got {self.max_episode_steps!r}")
         check(self.eval_max_episode_steps is None or (isinstance(self.eval_max_episode_steps, int) and self.eval_max_episode_steps >= 1),
               f"eval_max_episode_steps must be None or an integer >= 1, got {self.eval_max_episode_steps!r}")
+        check(self.reflector_worker in WORKERS, f"reflector_worker must be one of {WORKERS}, got {self.reflector_worker!r}")
         check(self.reflector_timeout is None or (_number(self.reflector_timeout) and self.reflector_timeout > 0),
               f"reflector_timeout must be None or > 0 seconds, got {self.reflector_timeout!r}")
         check(_number(self.min_free_disk_mb) and self.min_free_disk_mb >= 0,

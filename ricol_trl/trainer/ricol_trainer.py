@@ -548,7 +548,7 @@ class RICOLTrainer(Trainer):
                 self._reflection_cache.max_entries = max(self._reflection_cache.max_entries, room)
                 data = reflect_dataset(data, self.reflector, num_samples=args.num_feedback_samples, cache=self._reflection_cache,
                                        progress=not args.disable_tqdm, max_feedback_chars=args.max_feedback_chars,
-                                       timeout=args.reflector_timeout)
+                                       timeout=args.reflector_timeout, worker=args.reflector_worker)
                 if args.durable_saves:   # a resumed run re-reads these answers instead of asking again
                     self._reflection_cache.sync()
         times["time/reflect"] = time.perf_counter() - started
