@@ -14,14 +14,21 @@ occurrence of PHASE:
 * ``train`` -- a micro-batch's loss (inside an optimizer step);
 * ``trajectories`` -- an iteration save, after the rows are written, before the rename;
 * ``checkpoint`` -- a checkpoint save, after the weights and optimizer are written, with half of
-  ``trainer_state.json`` on disk.
+  ``trainer_state.json`` on disk;
+* ``collective`` -- an iteration's metrics reduce over processes, 3 s after the process's call
+  (the others are waiting inside the reduce by then).
+
+Under ``accelerate launch`` (several processes) ``--kill-rank R`` makes only process R die,
+``--hang`` makes it hang for ever instead (alive, its sockets open: the others must time out,
+``--ddp-timeout``), ``--low-disk-rank R`` makes process R's free-space probe report 0.5 MiB.
 
 ``--resume`` runs ``train(resume_from_checkpoint=True)``. ``--power-log STORE`` journals every fsync
 under OUTPUT_DIR into STORE (:mod:`power_loss`), so the SIGKILL can stand for a power cut: the
 folder a power loss would leave is then rebuilt from STORE. ``--no-durable`` turns
-``durable_saves`` off (the journal then shows what is lost without the fsyncs). ``OUTPUT_DIR.started`` is created when
-the set-up (imports, model, trainer) is done and training begins; at the end the adapter is saved
-to ``OUTPUT_DIR/final`` and ``OUTPUT_DIR/done.json`` records the step count.
+``durable_saves`` off (the journal then shows what is lost without the fsyncs).
+``OUTPUT_DIR.started`` is created when the set-up (imports, model, trainer) is done and training
+begins; at the end the adapter is saved to ``OUTPUT_DIR/final`` and ``OUTPUT_DIR/done.json``
+records the step count.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -47,14 +55,18 @@ from ricol_trl.envs import make_env  # noqa: E402
 from ricol_trl.models import make_tiny_model  # noqa: E402
 from ricol_trl.reflectors import KeyDoorHindsightReflector, ReflectionCache  # noqa: E402
 
-PHASES = ("rollout", "reflect", "cache", "score", "train", "trajectories", "checkpoint")
+PHASES = ("rollout", "reflect", "cache", "score", "train", "trajectories", "checkpoint", "collective")
+RANK = int(os.environ.get("RANK", "0"))   # set by torchrun / accelerate launch
 
 
 class _Killer:
-    def __init__(self, spec: str | None):
+    def __init__(self, spec: str | None, rank: int | None = None, hang: bool = False):
         self.phase, self.at = (None, 0) if not spec else (spec.split(":")[0], int(spec.split(":")[1]))
         if self.phase is not None and self.phase not in PHASES:
             raise SystemExit(f"unknown phase {self.phase!r}; one of {PHASES}")
+        if rank is not None and rank != RANK:   # another process is the one to die
+            self.phase = None
+        self.hang = hang
         self.counts = dict.fromkeys(PHASES, 0)
 
     def reached(self, phase: str) -> bool:
@@ -65,8 +77,10 @@ class _Killer:
         if self.reached(phase):
             self.now()
 
-    @staticmethod
-    def now() -> None:
+    def now(self) -> None:
+        if self.hang:   # alive, its sockets open, answering nothing
+            while True:
+                time.sleep(3600)
         os.kill(os.getpid(), signal.SIGKILL)
 
 
@@ -128,6 +142,16 @@ def install(killer: _Killer) -> None:
 
     ReflectionCache.put = put
 
+    original_metrics = RICOLTrainer._metrics
+
+    def metrics(self, data):
+        if killer.reached("collective"):   # the other processes are inside the reduce by the time this one dies
+            time.sleep(3)
+            killer.now()
+        return original_metrics(self, data)
+
+    RICOLTrainer._metrics = metrics
+
 
 class KillableReflector(KeyDoorHindsightReflector):
     def __init__(self, killer: _Killer):
@@ -164,29 +188,40 @@ def main(argv=None) -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--power-log", default=None)
     parser.add_argument("--no-durable", action="store_true")
+    parser.add_argument("--kill-rank", type=int, default=None, help="only this process dies (multi-process runs)")
+    parser.add_argument("--hang", action="store_true", help="at --kill-at, hang for ever instead of dying")
+    parser.add_argument("--low-disk-rank", type=int, default=None, help="this process's free-space probe says 0.5 MiB")
+    parser.add_argument("--ddp-timeout", type=int, default=1800)
     args = parser.parse_args(argv)
+    if args.low_disk_rank is not None and args.low_disk_rank == RANK:
+        import ricol_trl.trainer.ricol_trainer as trainer_module
+
+        trainer_module.free_disk_bytes = lambda folder: 2**19
     if args.power_log:
         from power_loss import FsyncJournal
 
         os.makedirs(args.output_dir, exist_ok=True)
         FsyncJournal(args.output_dir, args.power_log).install()
-    killer = _Killer(args.kill_at)
+    killer = _Killer(args.kill_at, rank=args.kill_rank, hang=args.hang)
     install(killer)
     model, tokenizer = make_tiny_model(seed=0)
     config = RICOLConfig(
         output_dir=args.output_dir, num_iterations=args.iterations, episodes_per_iteration=4, num_envs=2,
         updates_per_iteration=2, max_episode_steps=6, per_device_train_batch_size=2, learning_rate=5e-3,
         save_strategy="steps", save_steps=1, eval_strategy="no", learning_curve=False, disable_tqdm=True,
-        use_cpu=True, seed=0, rollout_seed=args.rollout_seed, report_to="none", min_free_disk_mb=0,
-        durable_saves=not args.no_durable,
+        use_cpu=True, seed=0, rollout_seed=args.rollout_seed, report_to="none",
+        durable_saves=not args.no_durable, ddp_timeout=args.ddp_timeout,
+        min_free_disk_mb=1 if args.low_disk_rank is not None else 0,
     )
     trainer = RICOLTrainer(model, args=config, env=env_factory(killer), reflector=KillableReflector(killer),
                            processing_class=tokenizer,
                            peft_config=LoraConfig(r=4, lora_alpha=8, target_modules="all-linear", lora_dropout=0.0))
-    Path(str(args.output_dir) + ".started").touch()   # imports and set-up done: the run proper starts
+    if RANK == 0:
+        Path(str(args.output_dir) + ".started").touch()   # imports and set-up done: the run proper starts
     trainer.train(resume_from_checkpoint=True if args.resume else None)
     trainer.save_model(str(Path(args.output_dir) / "final"))
-    Path(args.output_dir, "done.json").write_text(json.dumps({"global_step": trainer.state.global_step}))
+    if RANK == 0:
+        Path(args.output_dir, "done.json").write_text(json.dumps({"global_step": trainer.state.global_step}))
 
 
 if __name__ == "__main__":

@@ -493,6 +493,102 @@ def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted
     record("SIGKILL: random moment", attempt, lost, delay=round(delay, 2), of=round(seconds, 2))
 
 
+# ============================================================================ multi-process faults
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _launch(folder: Path, *args: str, timeout: float = 400) -> tuple[subprocess.CompletedProcess, float]:
+    """The worker as a 2-process ``accelerate launch`` run (DDP over gloo on the CPU); the
+    result and its seconds."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+               "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+               "--main_process_port", str(_free_port()), str(WORKER), str(folder), *args]
+    started = time.monotonic()
+    result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+    return result, time.monotonic() - started
+
+
+RANK_SHARDS = [f"iteration-000{i}-rank{r}" for i in range(3) for r in range(2)]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_two_processes(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("uninterrupted-ddp") / "out"
+    result, _ = _launch(folder)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return folder
+
+
+def _check_resumed_two_processes(folder: Path, before: dict, result: subprocess.CompletedProcess, reference: Path) -> int:
+    """Every process's rows saved before the fault are there unchanged, none duplicated, and the
+    adapter equals the uninterrupted run's; return the rows lost (asserted 0)."""
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads((folder / "done.json").read_text())["global_step"] == 6
+    after = saved_rows(folder)
+    assert sorted(after) == sorted(RANK_SHARDS)
+    lost = sum(n for name, (digest, n) in before.items() if _fingerprint(folder / "trajectories" / name) != digest)
+    keys = [k for rows in after.values() for k in row_keys(rows)]
+    assert len(keys) == len(set(keys))
+    assert all(_fingerprint(folder / "trajectories" / n) == _fingerprint(reference / "trajectories" / n) for n in RANK_SHARDS)
+    expected, resumed = _adapter(reference), _adapter(folder)
+    assert all(torch.allclose(expected[k], resumed[k], atol=1e-6) for k in expected)
+    assert lost == 0
+    return lost
+
+
+RANK_FAULTS = {
+    "mid-iteration": ("2-process run: SIGKILL of process 1 inside the loss of optimizer step 4", "train:4"),
+    "mid-collective": ("2-process run: SIGKILL of process 1 while process 0 waits in iteration 1's metrics reduce",
+                       "collective:2"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", list(RANK_FAULTS))
+def test_one_process_killed_the_others_stop_and_the_resumed_run_is_whole(tmp_path, fault, uninterrupted_two_processes):
+    tried(f"one process killed: {fault}", RANK_FAULTS[fault][0])
+    folder = tmp_path / "out"
+    killed, seconds = _launch(folder, "--kill-at", RANK_FAULTS[fault][1], "--kill-rank", "1")
+    assert killed.returncode != 0 and "rank 1" in killed.stderr or "exitcode" in killed.stderr, killed.stderr[-3000:]
+    assert seconds < 300   # the survivor did not wait for ever (the launcher stopped it)
+    before = _snapshot(folder)
+    assert before   # iteration 0 of both processes had been saved
+    resumed, _ = _launch(folder, "--resume")
+    lost = _check_resumed_two_processes(folder, before, resumed, uninterrupted_two_processes)
+    record(f"one process killed: {fault}", 0, lost, seconds_to_stop=round(seconds, 1))
+
+
+@pytest.mark.slow
+def test_a_hung_process_makes_the_others_time_out(tmp_path):
+    tried("one process hung", "2-process run: process 1 hangs for ever before iteration 1's metrics reduce "
+          "(alive, sockets open); ddp_timeout=20 s")
+    folder = tmp_path / "out"
+    hung, seconds = _launch(folder, "--kill-at", "collective:2", "--kill-rank", "1", "--hang", "--ddp-timeout", "20")
+    assert hung.returncode != 0
+    assert re.search(r"[Tt]imed? ?out", hung.stderr), hung.stderr[-3000:]   # the collective's bounded wait ended it
+    assert seconds < 250
+    record("one process hung", 0, 0, seconds_to_stop=round(seconds, 1))
+
+
+@pytest.mark.slow
+def test_processes_decide_the_free_space_check_together(tmp_path):
+    tried("processes disagree: free space", "2-process run: process 1's free-space probe reports 0.5 MiB, process 0's "
+          "the real disk")
+    folder = tmp_path / "out"
+    result, seconds = _launch(folder, "--low-disk-rank", "1", timeout=300)
+    assert result.returncode != 0
+    # both processes stop with the same clear error, before any rollout
+    assert result.stderr.count("only 0.5 MiB free") >= 2 and "(process 1)" in result.stderr, result.stderr[-3000:]
+    assert not (folder / "trajectories").exists() or not any((folder / "trajectories").iterdir())
+    record("processes disagree: free space", 0, 0, seconds=round(seconds, 1))
+
+
 # ================================================================================== power loss
 def test_the_power_loss_image_keeps_only_what_was_synced(tmp_path):
     """The simulated power loss itself: unsynced data comes back empty, an unsynced name is undone."""

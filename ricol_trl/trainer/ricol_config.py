@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from dataclasses import dataclass, field
+from datetime import timedelta
+from functools import cached_property
 from typing import Any
 
 from transformers import TrainingArguments
@@ -252,6 +255,17 @@ class RICOLConfig(TrainingArguments):
     logging_steps: float = field(default=1, metadata={"help": "Log every X optimizer steps."})
     save_strategy: str = field(default="no", metadata={"help": "Checkpoint strategy ('no', 'steps', 'epoch')."})
     ddp_find_unused_parameters: bool | None = field(default=False, metadata={"help": "DDP's find_unused_parameters (every LoRA weight is used)."})
+
+    @cached_property
+    def _setup_devices(self):
+        # TrainingArguments passes ddp_timeout to the process group on GPUs but not with
+        # use_cpu=True (gloo keeps its 30 minutes): set the group up here first, with it, so a
+        # process that hangs stops the others after ddp_timeout seconds on every device
+        import torch.distributed as dist
+
+        if self.use_cpu and int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
+            dist.init_process_group(backend=self.ddp_backend or "gloo", timeout=timedelta(seconds=self.ddp_timeout))
+        return TrainingArguments._setup_devices.func(self)
 
     def __post_init__(self):
         for name in ("env_kwargs", "model_init_kwargs"):   # JSON strings from the command line

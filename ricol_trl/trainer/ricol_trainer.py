@@ -37,6 +37,7 @@ from typing import Any
 import datasets
 import torch
 from transformers import PreTrainedModel, Trainer, TrainerCallback, set_seed
+from accelerate.utils import gather_object
 from transformers.trainer_utils import rotate_checkpoints
 
 from ..advantages import expert_target, ricl_target, tilted_target, token_awr_weights
@@ -106,6 +107,11 @@ def _disk_failure(error: BaseException, folder: Path) -> str | None:
             return "No space left on device"
         return f"torch could not write the file ({str(error).strip()[:120]})"
     return None
+
+
+def free_disk_bytes(folder: str | os.PathLike) -> int:
+    """Free bytes on the disk holding ``folder`` (the free-space check's probe)."""
+    return shutil.disk_usage(folder).free
 
 
 def _folder_bytes(folder: Path) -> int:
@@ -656,6 +662,11 @@ class RICOLTrainer(Trainer):
             if self._teacher is not None:
                 _save_teacher(self._teacher, temporary / TEACHER_FILE)
             (temporary / "metrics.json").write_text(json.dumps(record, indent=2))
+            if final.exists():   # collected again (another process had lost its share): the new copy wins
+                superseded = final.with_name(final.name + ".superseded")
+                shutil.rmtree(superseded, ignore_errors=True)
+                os.replace(final, superseded)
+                shutil.rmtree(superseded)
             if self.args.durable_saves:   # whole or absent after a power loss, not only after a kill
                 durable_replace(temporary, final)
             else:
@@ -673,21 +684,36 @@ class RICOLTrainer(Trainer):
     def _check_free_space(self, iteration: int) -> None:
         """Refuse to start an iteration (before any rollout) when the disk cannot take what it
         will write: its rows and a checkpoint, estimated as twice the last ones, and at least
-        ``min_free_disk_mb``."""
-        if not (self.args.save_trajectories or self.args.save_strategy != "no"):
-            return
-        previous = self._iteration_path(iteration - 1)
-        checkpoint = last_complete_checkpoint(self.args.output_dir) if self.args.save_strategy != "no" else None
-        estimate = 2 * ((_folder_bytes(previous) if previous.exists() else 0)
-                        + (_folder_bytes(checkpoint) if checkpoint is not None else 0))
-        needed = max(estimate, int(self.args.min_free_disk_mb * 2**20))
-        free = shutil.disk_usage(self.args.output_dir).free
-        if free < needed:
-            raise RuntimeError(
-                f"only {free / 2**20:.1f} MiB free under {self.args.output_dir}; iteration {iteration} needs about "
-                f"{needed / 2**20:.1f} MiB (its trajectories and checkpoints; min_free_disk_mb="
-                f"{self.args.min_free_disk_mb}). Nothing of this iteration was started: free space and rerun with "
-                "resume_from_checkpoint=True")
+        ``min_free_disk_mb``. Decided together: every process checks its own disk, and all of
+        them stop when one lacks space (none is left waiting in a collective)."""
+        problem = None
+        if self.args.save_trajectories or self.args.save_strategy != "no":
+            previous = self._iteration_path(iteration - 1)
+            checkpoint = last_complete_checkpoint(self.args.output_dir) if self.args.save_strategy != "no" else None
+            estimate = 2 * ((_folder_bytes(previous) if previous.exists() else 0)
+                            + (_folder_bytes(checkpoint) if checkpoint is not None else 0))
+            needed = max(estimate, int(self.args.min_free_disk_mb * 2**20))
+            free = free_disk_bytes(self.args.output_dir)
+            if free < needed:
+                problem = (f"only {free / 2**20:.1f} MiB free under {self.args.output_dir}; iteration {iteration} needs "
+                           f"about {needed / 2**20:.1f} MiB (its trajectories and checkpoints; min_free_disk_mb="
+                           f"{self.args.min_free_disk_mb})")
+        problems = [problem]
+        if self.args.world_size > 1:
+            problems = gather_object([problem])
+        found = [(rank, text) for rank, text in enumerate(problems) if text is not None]
+        if found:
+            rank, text = found[0]
+            where = f" (process {rank})" if self.args.world_size > 1 else ""
+            raise RuntimeError(f"{text}{where}. Nothing of this iteration was started: free space and rerun with "
+                               "resume_from_checkpoint=True")
+
+    def _all_processes(self, flag: bool) -> bool:
+        """Whether ``flag`` holds on every process (one collective; ``flag`` itself when alone)."""
+        if self.args.world_size == 1:
+            return flag
+        agreed = self.accelerator.reduce(torch.tensor(int(flag), device=self.accelerator.device), reduction="sum")
+        return int(agreed) == self.args.world_size
 
     def _load_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict] | None:
         """A saved iteration's rows and metrics (and its self-distillation teacher, memory-mapped,
@@ -714,6 +740,12 @@ class RICOLTrainer(Trainer):
     def _start_iteration(self, iteration: int, start_step: int) -> None:
         self._finish_iteration()
         loaded = self._load_iteration(iteration) if self.args.save_trajectories else None
+        # resume from saved rows only where every process has its share (one process may have
+        # saved an iteration that another lost to the kill): else all collect it again together
+        if not self._all_processes(loaded is not None) and loaded is not None:
+            warnings.warn(f"iteration {iteration}: this process's rows were saved but another process's were not; "
+                          "every process collects the iteration again")
+            loaded, self._teacher = None, None
         record, agreement = None, {}
         if loaded is not None:
             data, record = loaded
