@@ -200,9 +200,8 @@ def _evaluation_line(when: str, metrics: dict, prefix: str, config) -> str:
     return line
 
 
-def run_train(argv: Sequence[str]) -> dict:
-    """Parse ``ricol-trl train`` options (YAML, then flags), train, evaluate; return the figures."""
-    parser = train_parser()
+def _train_argv(parser, argv: Sequence[str]) -> list[str]:
+    """``ricol-trl train``'s flags with a ``--config`` YAML file expanded in front of the others."""
     argv = list(argv)
     if "--config" in argv:
         at = argv.index("--config")
@@ -210,7 +209,40 @@ def run_train(argv: Sequence[str]) -> dict:
             raise SystemExit("ricol-trl train: --config needs a file")
         known = {action.dest for action in parser._actions}
         argv = _yaml_to_argv(argv[at + 1], known) + argv[:at] + argv[at + 2 :]
-    script, config = parser.parse_args_into_dataclasses(args=argv)
+    return argv
+
+
+def _log_level(argv: Sequence[str]) -> str | None:
+    """The last ``--log_level`` of ``argv`` (``--log_level X`` or ``--log_level=X``)."""
+    level = None
+    for i, arg in enumerate(argv):
+        if arg == "--log_level" and i + 1 < len(argv):
+            level = argv[i + 1]
+        elif arg.startswith("--log_level="):
+            level = arg.split("=", 1)[1]
+    return level
+
+
+def train_command(argv: Sequence[str]) -> int:
+    """``ricol-trl train``: :func:`run_train`, with a fault it cannot survive reported as one
+    line on stderr and exit status 1 (the full traceback only under ``--log_level debug``)."""
+    debug = _log_level(_train_argv(train_parser(), argv)) == "debug"
+    try:
+        run_train(argv)
+    except Exception as error:  # noqa: BLE001 -- reported, not hidden: the status is 1
+        if debug:
+            raise
+        message = (str(error).strip().splitlines() or [""])[0][:500]
+        print(f"ricol-trl train: {type(error).__name__}: {message}\n"
+              "(the full traceback: rerun with --log_level debug)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_train(argv: Sequence[str]) -> dict:
+    """Parse ``ricol-trl train`` options (YAML, then flags), train, evaluate; return the figures."""
+    parser = train_parser()
+    script, config = parser.parse_args_into_dataclasses(args=_train_argv(parser, argv))
     from .trainer import RICOLTrainer
 
     envs = [e.strip() for e in script.env.split(",") if e.strip()]
@@ -396,8 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ricol-trl`` command."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["train"]:
-        run_train(argv[1:])
-        return 0
+        return train_command(argv[1:])
     parser = build_parser()
     args = _apply_config(parser, argv)
     if args.command == "view":

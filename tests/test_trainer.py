@@ -511,6 +511,21 @@ def test_cli_trains_gigpo_and_self_distillation(tmp_path, method):
         assert "feedback" in rows.column_names and (out / "trajectories/iteration-0000/teacher_logprobs.pt").exists()
 
 
+def test_cli_train_reports_a_fatal_fault_in_one_line_and_the_traceback_only_under_debug(tmp_path, capsys):
+    from ricol_trl.cli import main
+
+    (tmp_path / "file").write_text("x")   # output_dir below a regular file: not writable, even for root
+    argv = ["train", "--model", "tiny", "--env", "keydoor", "--output_dir", str(tmp_path / "file" / "out"),
+            "--num_iterations", "1", "--use_cpu", "true", "--disable_tqdm", "true", "--evaluate_before", "false"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    lines = [line for line in err.strip().splitlines() if line.startswith("ricol-trl train:") or "Traceback" in line]
+    assert lines[0].startswith("ricol-trl train: PermissionError: output_dir") and "is not writable" in lines[0]
+    assert "Traceback" not in err and "--log_level debug" in err
+    with pytest.raises(PermissionError, match="is not writable"):
+        main(argv + ["--log_level", "debug"])
+
+
 def test_cli_train_rejects_unknown_yaml_keys(tmp_path):
     yaml_file = tmp_path / "bad.yaml"
     yaml_file.write_text("model: tiny\nnot_an_option: 3\n")
