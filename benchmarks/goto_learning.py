@@ -227,9 +227,28 @@ def wilson(rate: float, n: int) -> tuple[float, float]:
     return success_interval(rate, n)
 
 
-def aggregate(base: dict, runs: list[dict]) -> dict:
+def optimal_return(args) -> float | None:
+    """The mean return of the optimal policy on the evaluation seeds, where it is known exactly
+    (the key-door corridor's dynamic programme); ``None`` elsewhere."""
+    if args.env != "keydoor":
+        return None
+    from ricol_trl.envs import make_env
+    from ricol_trl.envs.keydoor import optimal_policy
+
+    env = make_env(args.env, **_env_kwargs(args))
+    values = env.exact_values(optimal_policy(**env.dynamics_kwargs()))
+    total = 0.0
+    for i in range(args.eval_episodes):
+        env.reset(seed=EVAL_SEED + i)
+        total += values.value(env.state)
+    return total / args.eval_episodes
+
+
+def aggregate(base: dict, runs: list[dict], optimal: float | None = None, episodes_per_iteration: int = 8) -> dict:
     """Per method: success at each evaluation point averaged over seeds, with the Wilson interval
-    of the pooled episodes, and the env steps at which the mean first reaches 50 % and 80 %."""
+    of the pooled episodes, and the env steps at which the mean first reaches 50 % and 80 %; with
+    ``optimal`` (the optimal policy's mean return on the evaluation seeds) also the first point
+    where every seed's greedy policy is optimal (its mean return equals it)."""
     table = {}
     for method in sorted({r["method"] for r in runs}):
         mine = [r for r in runs if r["method"] == method]
@@ -245,27 +264,38 @@ def aggregate(base: dict, runs: list[dict]) -> dict:
             rate = sum(p["success_rate"] * p["episodes"] for p in points) / n
             curve.append({"iterations": k, "env_steps": sum(p["env_steps"] for p in points) / len(points),
                           "success_rate": rate, "interval": wilson(rate, n), "seeds": len(points),
-                          "per_seed": [p["success_rate"] for p in points]})
+                          "per_seed": [p["success_rate"] for p in points],
+                          "mean_return": sum(p["mean_return"] for p in points) / len(points),
+                          "per_seed_return": [p["mean_return"] for p in points]})
         reach = {}
         for goal in (0.5, 0.8):
             hit = next((c["env_steps"] for c in curve if c["success_rate"] >= goal), None)
             reach[f"env_steps_to_{int(goal * 100)}"] = hit
+        if optimal is not None:
+            first = next((c for c in curve[1:] if all(abs(r - optimal) < 1e-4 for r in c["per_seed_return"])), None)
+            reach["env_steps_to_optimal"] = None if first is None else first["env_steps"]
+            reach["episodes_to_optimal"] = None if first is None else first["iterations"] * episodes_per_iteration
         table[method] = {"curve": curve, **reach, "seeds": sorted(r["seed"] for r in mine),
                          "seconds_per_run": sum(r["seconds"] for r in mine) / len(mine)}
     return table
 
 
-def markdown(base: dict, table: dict) -> str:
-    lines = ["| method | seeds | final greedy success (95 % interval) | env steps | to 50 % | to 80 % | minutes per run |",
-             "|---|---|---|---|---|---|---|"]
+def markdown(base: dict, table: dict, optimal: float | None = None) -> str:
+    extra = optimal is not None
+    lines = ["| method | seeds | final greedy success (95 % interval) | env steps | to 50 % | to 80 % |"
+             + (" final mean return | episodes to optimal |" if extra else "") + " minutes per run |",
+             "|---|---|---|---|---|---|" + ("---|---|" if extra else "") + "---|"]
     low, high = wilson(base["success_rate"], base["episodes"])
-    lines.append(f"| untrained | - | {base['success_rate']:.0%} ({low:.0%}-{high:.0%}) | 0 | | | |")
+    lines.append(f"| untrained | - | {base['success_rate']:.0%} ({low:.0%}-{high:.0%}) | 0 | | |"
+                 + (f" {base['mean_return']:.3f} (optimal {optimal:.3f}) | |" if extra else "") + " |")
     for method, row in table.items():
         last = row["curve"][-1]
         f = lambda v: "not reached" if v is None else f"{v:.0f}"  # noqa: E731
         lines.append(f"| {method} | {len(row['seeds'])} | {last['success_rate']:.0%} ({last['interval'][0]:.0%}-"
                      f"{last['interval'][1]:.0%}) | {last['env_steps']:.0f} | {f(row['env_steps_to_50'])} | "
-                     f"{f(row['env_steps_to_80'])} | {row['seconds_per_run'] / 60:.1f} |")
+                     f"{f(row['env_steps_to_80'])} |"
+                     + (f" {last['mean_return']:.3f} | {f(row['episodes_to_optimal'])} |" if extra else "")
+                     + f" {row['seconds_per_run'] / 60:.1f} |")
     return "\n".join(lines)
 
 
@@ -364,15 +394,17 @@ def main(argv=None) -> dict:
                 runs.append(result)
     if base is None or not runs:
         raise SystemExit(f"nothing to report in {results_dir}")
-    table = aggregate(base, runs)
+    optimal = optimal_return(args)
+    table = aggregate(base, runs, optimal, args.episodes)
     shown = sys.argv[1:] if argv is None else list(argv)
     summary = {"command": "python benchmarks/goto_learning.py " + " ".join(shown), "args": vars(args),
-               "untrained": base, "methods": table, "runs": runs}
+               "untrained": base, "methods": table, "runs": runs,
+               **({"optimal_mean_return": optimal} if optimal is not None else {})}
     os.makedirs(os.path.dirname(args.output) or ".", exist_ok=True)
     with open(args.output, "w") as handle:
         json.dump(summary, handle, indent=2)
     plot(table, os.path.splitext(args.output)[0] + ".png", args.env, step_cap(args))
-    print(markdown(base, table))
+    print(markdown(base, table, optimal))
     return summary
 
 
