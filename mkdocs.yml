@@ -99,4 +99,5 @@ nav:
       - ricol_trl.losses: api/losses.md
       - ricol_trl.grpo: api/grpo.md
       - ricol_trl.models: api/models.md
+      - ricol_trl.durability: api/durability.md
       - ricol_trl.cli: api/cli.md

@@ -510,7 +510,16 @@ def _launch(folder: Path, *args: str, timeout: float = 400) -> tuple[subprocess.
                "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
                "--main_process_port", str(_free_port()), str(WORKER), str(folder), *args]
     started = time.monotonic()
-    result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env, cwd=str(ROOT))
+    # a session of its own: past the timeout every process of the launch is killed, none left behind
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                               cwd=str(ROOT), start_new_session=True)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        raise
+    result = subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
     return result, time.monotonic() - started
 
 
