@@ -555,6 +555,24 @@ def test_babyai_search_rule_for_an_object_out_of_view():
         BabyAIHindsightReflector(unseen="guess")
 
 
+def test_babyai_search_rule_computes_visibility_once_per_state(monkeypatch):
+    import ricol_trl.reflectors.babyai as babyai
+
+    calls = []
+    real = babyai._focus_in_view
+    monkeypatch.setattr(babyai, "_focus_in_view", lambda world, state: calls.append(1) or real(world, state))
+    goto = dict(role="goto", type="key", color="green")
+    behind = _state(width=7, agent=(3, 2), direction=0, objects=[("key", "green", (1, 3), 0)], targets=[goto])
+    ahead = _state(width=7, agent=(1, 2), direction=0, objects=[("key", "green", (4, 3), 0)], targets=[goto])
+    for style in ("action", "brief", "recommend"):
+        reflector = BabyAIHindsightReflector(style=style, unseen="search")
+        calls.clear()
+        first = [reflector.reflect_row(_row(state, action)) for state in (behind, ahead) for action in ("go forward", "turn right")]
+        assert len(calls) == 2   # one visibility check per distinct state, however many rows and uses
+        again = [reflector.reflect_row(_row(state, action)) for state in (behind, ahead) for action in ("go forward", "turn right")]
+        assert len(calls) == 2 and [r.to_dict() for r in again] == [r.to_dict() for r in first]
+
+
 def test_babyai_search_rule_is_followable_from_the_observation():
     """Following the search-rule feedback greedily, the agent reaches the goto target (a policy of
     the observation alone can do the same: the rule never depends on what is out of view)."""

@@ -647,7 +647,7 @@ class BabyAIHindsightReflector(Reflector):
         self.unseen = unseen
         self.max_states = int(max_states)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[str, tuple[_World, BabyAIPlan]] = OrderedDict()
+        self._cache: OrderedDict[str, list] = OrderedDict()   # state -> [world, plan, searching]
 
     def fingerprint(self) -> str:
         """Name, wording version and settings."""
@@ -660,19 +660,23 @@ class BabyAIHindsightReflector(Reflector):
 
     # -- analysis -----------------------------------------------------------------------------
 
-    def analyse(self, env_state: str | dict[str, Any]) -> tuple[_World, BabyAIPlan]:
-        """The (cached) decoded world and plan of a state."""
+    def _entry(self, env_state: str | dict[str, Any]) -> list:
+        """The cache entry of a state: ``[world, plan, searching or None until asked]``."""
         key = env_state if isinstance(env_state, str) else json.dumps(env_state, sort_keys=True)
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
         state = json.loads(key)
-        world = _World(state)
-        result = plan_babyai(state, max_states=self.max_states)
-        self._cache[key] = (world, result)
+        entry = [_World(state), plan_babyai(state, max_states=self.max_states), None]
+        self._cache[key] = entry
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
+        return entry
+
+    def analyse(self, env_state: str | dict[str, Any]) -> tuple[_World, BabyAIPlan]:
+        """The (cached) decoded world and plan of a state."""
+        world, result, _ = self._entry(env_state)
         return world, result
 
     def plan(self, env_state: str | dict[str, Any]) -> BabyAIPlan:
@@ -680,14 +684,16 @@ class BabyAIHindsightReflector(Reflector):
         return self.analyse(env_state)[1]
 
     def searching(self, env_state: str | dict[str, Any]) -> bool:
-        """Whether the ``"search"`` rule applies to a state (see ``unseen``)."""
+        """Whether the ``"search"`` rule applies to a state (see ``unseen``); cached with its plan."""
         if self.unseen != "search":
             return False
-        world, result = self.analyse(env_state)
-        if not result.distance:  # no plan, or the mission is complete
-            return False
-        state = json.loads(env_state) if isinstance(env_state, str) else env_state
-        return not _focus_in_view(world, state)
+        entry = self._entry(env_state)
+        if entry[2] is None:
+            world, result, _ = entry
+            state = json.loads(env_state) if isinstance(env_state, str) else env_state
+            # no plan, or the mission is complete: nothing to search for
+            entry[2] = bool(result.distance) and not _focus_in_view(world, state)
+        return entry[2]
 
     def optimal_actions(self, env_state: str | dict[str, Any]) -> list[str]:
         """The actions the feedback counts as best at a state: the planner's optimal actions, or
