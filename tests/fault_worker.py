@@ -194,9 +194,9 @@ def main(argv=None) -> None:
     parser.add_argument("--ddp-timeout", type=int, default=1800)
     args = parser.parse_args(argv)
     if args.low_disk_rank is not None and args.low_disk_rank == RANK:
-        import ricol_trl.trainer.ricol_trainer as trainer_module
+        import ricol_trl.trainer.storage as storage
 
-        trainer_module.free_disk_bytes = lambda folder: 2**19
+        storage.free_disk_bytes = lambda folder: 2**19
     if args.power_log:
         from power_loss import FsyncJournal
 

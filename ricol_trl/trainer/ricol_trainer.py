@@ -24,7 +24,6 @@ the iteration it stopped in and continues mid-pass with the same micro-batches.
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
@@ -41,7 +40,7 @@ from accelerate.utils import gather_object
 from transformers.trainer_utils import rotate_checkpoints
 
 from ..advantages import expert_target, ricl_target, tilted_target, token_awr_weights
-from ..durability import durable_replace, fsync_dir, fsync_file, fsync_tree, write_text_durably
+from ..durability import fsync_file
 from ..envs import make_env
 from ..losses import (
     action_set_kl,
@@ -59,21 +58,13 @@ from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, ScoringPolicy, collect_rollouts
 from ..scoring import ActionScorer, encode_prompt
 from ..trajectories import FEATURES, summarize, validate_trajectories
+from . import reporting, storage
 from .ricol_config import RICOLConfig
+from .storage import last_complete_checkpoint
 
 __all__ = ["RICOLTrainer", "last_complete_checkpoint"]
 
-PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
-CITATION = """@inproceedings{chen2025ricol,
-  title     = {Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models},
-  author    = {Chen and others},
-  booktitle = {Advances in Neural Information Processing Systems (NeurIPS)},
-  year      = {2025}
-}"""
 WEIGHTS_COLUMN = "train_weights"
-TEACHER_FILE = "teacher_logprobs.pt"   # an iteration's self-distillation teacher, beside its rows
-TRAINER_STATE = "trainer_state.json"   # the Trainer writes it last into a checkpoint
-CHECKPOINT_MANIFEST = "checkpoint_manifest.json"   # RICOLTrainer's, after the Trainer's files
 
 
 class _Pacer(torch.utils.data.Dataset):
@@ -87,108 +78,6 @@ class _Pacer(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict[str, int]:
         return {"micro_batch": index}
-
-
-_DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
-
-
-def _disk_failure(error: BaseException, folder: Path) -> str | None:
-    """What went wrong when ``error`` is a failed write to ``folder`` (full disk, read-only
-    folder, no permission), or ``None`` for any other error. torch's checkpoint writer reports a
-    full disk as a ``RuntimeError`` of its own ("unexpected pos ..."), not as ``OSError``."""
-    if isinstance(error, OSError) and error.errno in _DISK_ERRORS:
-        return error.strerror or str(error)
-    if isinstance(error, RuntimeError) and any(m in str(error) for m in ("inline_container", "PytorchStreamWriter", "unexpected pos")):
-        try:
-            free = shutil.disk_usage(folder if folder.exists() else folder.parent).free
-        except OSError:
-            free = None
-        if free is not None and free < 2**20:
-            return "No space left on device"
-        return f"torch could not write the file ({str(error).strip()[:120]})"
-    return None
-
-
-def free_disk_bytes(folder: str | os.PathLike) -> int:
-    """Free bytes on the disk holding ``folder`` (the free-space check's probe)."""
-    return shutil.disk_usage(folder).free
-
-
-def _folder_bytes(folder: Path) -> int:
-    total = 0
-    for root, _, files in os.walk(folder):
-        for name in files:
-            try:
-                total += os.path.getsize(os.path.join(root, name))
-            except OSError:
-                pass
-    return total
-
-
-def _complete_checkpoint(folder: Path, manifest_required: bool = False) -> bool:
-    """A checkpoint is complete when its ``trainer_state.json`` (the Trainer writes it last)
-    parses and, where it has one, every file of its :data:`CHECKPOINT_MANIFEST` is there with the
-    size recorded (a power loss can leave files empty that a kill would have left whole).
-    ``manifest_required``: one without a manifest counts as cut short (its run writes them)."""
-    try:
-        if "global_step" not in json.loads((folder / TRAINER_STATE).read_text()):
-            return False
-    except (OSError, ValueError):
-        return False
-    try:
-        files = json.loads((folder / CHECKPOINT_MANIFEST).read_text())["files"]
-    except FileNotFoundError:
-        return not manifest_required
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
-    try:
-        return all((folder / name).stat().st_size == size for name, size in files.items())
-    except OSError:
-        return False
-
-
-def _write_checkpoint_manifest(folder: Path, durable: bool) -> None:
-    """Record every file of the finished checkpoint ``folder`` and its size (written last)."""
-    files = {str(path.relative_to(folder)): path.stat().st_size
-             for path in sorted(folder.rglob("*")) if path.is_file() and path.name != CHECKPOINT_MANIFEST}
-    text = json.dumps({"files": files}, indent=1)
-    if durable:
-        write_text_durably(folder / CHECKPOINT_MANIFEST, text)
-    else:
-        (folder / CHECKPOINT_MANIFEST).write_text(text)
-
-
-def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
-    """The ``checkpoint-N`` folder of ``output_dir`` with the largest N whose save finished (one
-    cut short by a kill, a full disk or a power loss -- no readable ``trainer_state.json``, or a
-    file not matching its manifest -- is passed over). Where any checkpoint of the folder has a
-    manifest (RICOLTrainer writes one last), one without it is passed over too."""
-    folder = Path(output_dir)
-    if not folder.is_dir():
-        return None
-    found = []
-    for path in folder.glob("checkpoint-*"):
-        suffix = path.name[len("checkpoint-"):]
-        if path.is_dir() and suffix.isdigit():
-            found.append((int(suffix), path))
-    manifests = any((path / CHECKPOINT_MANIFEST).exists() for _, path in found)
-    for _, path in sorted(found, reverse=True):
-        if _complete_checkpoint(path, manifest_required=manifests):
-            return path
-        warnings.warn(f"{path.name} is incomplete (its save was interrupted); passed over")
-    return None
-
-
-def _check_writable(folder: str) -> None:
-    """Fail before any rollout when ``output_dir`` cannot take files (read-only, not a folder)."""
-    try:
-        os.makedirs(folder, exist_ok=True)
-        probe = Path(folder) / f".ricol-write-test-{os.getpid()}"
-        probe.write_bytes(b"ok")
-        probe.unlink()
-    except OSError as error:
-        raise PermissionError(f"output_dir {folder!r} is not writable ({error.strerror or error}); "
-                              "trajectories and checkpoints could not be saved") from None
 
 
 def _specs(env: Any) -> list:
@@ -209,20 +98,6 @@ def _finite(values: list[float]) -> list[float]:
     """``values`` with NaN/inf replaced by 0 (a row with unusable scores trains with weight 0, but
     a NaN times 0 would still be NaN)."""
     return [v if math.isfinite(v) else 0.0 for v in values]
-
-
-def _save_teacher(teacher: list[torch.Tensor], path: Path) -> None:
-    """One iteration's vocabulary teacher (one ``[n_tokens, vocab]`` tensor per row) as a single
-    ``[sum n_tokens, vocab]`` tensor and the row lengths."""
-    lengths = torch.tensor([t.shape[0] for t in teacher], dtype=torch.long)
-    flat = torch.cat(list(teacher)) if teacher else torch.zeros(0, 0)
-    torch.save({"logprobs": flat, "lengths": lengths}, path)
-
-
-def _load_teacher(path: Path) -> list[torch.Tensor]:
-    """:func:`_save_teacher`'s rows, memory-mapped: views of the file, read from disk when used."""
-    saved = torch.load(path, mmap=True, weights_only=True)
-    return list(torch.split(saved["logprobs"], saved["lengths"].tolist())) if len(saved["lengths"]) else []
 
 
 def _policy_column(data: datasets.Dataset) -> str | None:
@@ -389,7 +264,7 @@ class RICOLTrainer(Trainer):
         if hasattr(model, "add_model_tags"):
             model.add_model_tags(self._tag_names)
 
-        _check_writable(args.output_dir)
+        storage.check_writable(args.output_dir)
         step_caps = {}   # the training environments' own step caps, for the max_steps bound
         for spec in _specs(env) + _specs(eval_env):
             if isinstance(spec, str):   # an unknown id fails here, with close matches, not mid-run
@@ -650,36 +525,9 @@ class RICOLTrainer(Trainer):
         return [weights[r, :n].tolist() for r, n in enumerate(lengths)]
 
     def _save_iteration(self, iteration: int, data: datasets.Dataset, record: dict) -> None:
-        """Write the iteration's rows and metrics to a temporary folder, then rename it: a kill
-        leaves either the whole iteration or nothing."""
-        final = self._iteration_path(iteration)
-        temporary = final.with_name(final.name + ".tmp")
-        try:
-            if temporary.exists():
-                shutil.rmtree(temporary)
-            temporary.mkdir(parents=True)
-            data.save_to_disk(str(temporary / "rows"))
-            if self._teacher is not None:
-                _save_teacher(self._teacher, temporary / TEACHER_FILE)
-            (temporary / "metrics.json").write_text(json.dumps(record, indent=2))
-            if final.exists():   # collected again (another process had lost its share): the new copy wins
-                superseded = final.with_name(final.name + ".superseded")
-                shutil.rmtree(superseded, ignore_errors=True)
-                os.replace(final, superseded)
-                shutil.rmtree(superseded)
-            if self.args.durable_saves:   # whole or absent after a power loss, not only after a kill
-                durable_replace(temporary, final)
-            else:
-                os.replace(temporary, final)
-        except (OSError, RuntimeError) as error:
-            shutil.rmtree(temporary, ignore_errors=True)   # free what the failed save took
-            problem = _disk_failure(error, final.parent)
-            if problem is None:
-                raise
-            raise RuntimeError(
-                f"could not save iteration {iteration}'s trajectories to {final.parent} ({problem}); "
-                f"the iterations saved before it and the checkpoints are intact: free space (or fix the folder) "
-                "and rerun with resume_from_checkpoint=True") from error
+        """:func:`storage.save_iteration` of this process's share of the iteration."""
+        storage.save_iteration(self._iteration_path(iteration), data, record, self._teacher,
+                               durable=self.args.durable_saves, iteration=iteration)
 
     def _check_free_space(self, iteration: int) -> None:
         """Refuse to start an iteration (before any rollout) when the disk cannot take what it
@@ -688,16 +536,9 @@ class RICOLTrainer(Trainer):
         them stop when one lacks space (none is left waiting in a collective)."""
         problem = None
         if self.args.save_trajectories or self.args.save_strategy != "no":
-            previous = self._iteration_path(iteration - 1)
             checkpoint = last_complete_checkpoint(self.args.output_dir) if self.args.save_strategy != "no" else None
-            estimate = 2 * ((_folder_bytes(previous) if previous.exists() else 0)
-                            + (_folder_bytes(checkpoint) if checkpoint is not None else 0))
-            needed = max(estimate, int(self.args.min_free_disk_mb * 2**20))
-            free = free_disk_bytes(self.args.output_dir)
-            if free < needed:
-                problem = (f"only {free / 2**20:.1f} MiB free under {self.args.output_dir}; iteration {iteration} needs "
-                           f"about {needed / 2**20:.1f} MiB (its trajectories and checkpoints; min_free_disk_mb="
-                           f"{self.args.min_free_disk_mb})")
+            problem = storage.free_space_problem(self.args.output_dir, iteration, self._iteration_path(iteration - 1),
+                                                 checkpoint, self.args.min_free_disk_mb)
         problems = [problem]
         if self.args.world_size > 1:
             problems = gather_object([problem])
@@ -718,11 +559,11 @@ class RICOLTrainer(Trainer):
     def _load_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict] | None:
         """A saved iteration's rows and metrics (and its self-distillation teacher, memory-mapped,
         into :attr:`_teacher`), or ``None``."""
-        path = self._iteration_path(iteration)
-        if not (path / "metrics.json").exists():
+        loaded = storage.load_iteration(self._iteration_path(iteration))
+        if loaded is None:
             return None
-        self._teacher = _load_teacher(path / TEACHER_FILE) if (path / TEACHER_FILE).exists() else None
-        return datasets.load_from_disk(str(path / "rows")), json.loads((path / "metrics.json").read_text())
+        data, record, self._teacher = loaded
+        return data, record
 
     def _iteration_at(self, step: int) -> tuple[int, int]:
         """The iteration that optimizer step ``step`` belongs to and the step it began at, from
@@ -767,7 +608,7 @@ class RICOLTrainer(Trainer):
             if self.args.save_trajectories:
                 self._save_iteration(iteration, data, record)
                 if self._teacher is not None:   # from now on read from disk, paged in as used
-                    self._teacher = _load_teacher(self._iteration_path(iteration) / TEACHER_FILE)
+                    self._teacher = storage.load_teacher(self._iteration_path(iteration) / storage.TEACHER_FILE)
         if not len(data):
             raise RuntimeError(f"iteration {iteration} produced no training rows (every episode empty or dropped)")
         if not self._buffer:
@@ -811,12 +652,7 @@ class RICOLTrainer(Trainer):
             record.setdefault("time/train", elapsed)
             if "fit/kl_target_after" not in record:
                 record.update(self._fit_after())
-            if self.args.durable_saves:
-                write_text_durably(path, json.dumps(record, indent=2))
-            else:
-                temporary = path.with_suffix(".json.tmp")
-                temporary.write_text(json.dumps(record, indent=2))
-                os.replace(temporary, path)
+            storage.rewrite_metrics(path, record, durable=self.args.durable_saves)
         self._iteration_started = None
 
     def _rows(self, data: datasets.Dataset) -> list[dict]:
@@ -1109,7 +945,7 @@ class RICOLTrainer(Trainer):
                 warnings.warn(f"no complete checkpoint in {self.args.output_dir}; starting from step 0"
                               + (" with the saved trajectories" if saved else ""))
             resume_from_checkpoint = str(found) if found is not None else None
-        elif resuming and not _complete_checkpoint(Path(resume_from_checkpoint)):
+        elif resuming and not storage.complete_checkpoint(Path(resume_from_checkpoint)):
             raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
                              "(no readable trainer_state.json); pass True to take the last complete one")
         if not resuming and saved:
@@ -1174,38 +1010,13 @@ class RICOLTrainer(Trainer):
 
     def plot_learning_curve(self, path: str | os.PathLike | None = None) -> Path | None:
         """Success rate of the training rollouts (and of evaluations) against environment steps,
-        saved as a PNG (default ``output_dir/learning_curve.png``)."""
+        saved as a PNG (default ``output_dir/learning_curve.png``; :func:`reporting.plot_learning_curve`)."""
         records = self.iteration_records()
         if not records:
             return None
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        steps, total = [], 0.0
-        for record in records:
-            total += record.get("env_steps", 0.0)
-            steps.append(total)
         path = Path(path) if path is not None else Path(self.args.output_dir) / "learning_curve.png"
-        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-        ax.plot(steps, [r["success_rate"] for r in records], marker="o", label="training rollouts (sampled)")
-        # greedy evaluations (evaluate() with any prefix), placed at the environment steps that the
-        # iterations finished by then had used
-        finished, ends = [0.0] + steps, self.iteration_end_steps(records)
-        evals = [(finished[sum(1 for end in ends if end <= step)], v) for step, v in self.evaluations]
-        if evals:
-            ax.plot([x for x, _ in evals], [v for _, v in evals], marker="s", linestyle="--", label="evaluation (greedy)")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("success rate")
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"RICOL on {self._env_name()}")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path)
-        plt.close(fig)
-        return path
+        return reporting.plot_learning_curve(records, self.evaluations, self.iteration_end_steps(records), path,
+                                             f"RICOL on {self._env_name()}")
 
     def _env_name(self) -> str:
         env = self.env if self.env is not None else "offline trajectories"
@@ -1218,88 +1029,47 @@ class RICOLTrainer(Trainer):
         """Write ``output_dir/README.md``: tags ``trl`` and ``ricol``, the base model, the
         environment, the training figures, the latest held-out evaluations (greedy success with its
         95 % interval), the learning curve (``learning_curve.png`` when it has been plotted) and
-        the paper's citation."""
+        the paper's citation (:func:`reporting.model_card`)."""
         if not self.is_world_process_zero():
             return
+        peft = hasattr(self.model, "peft_config")
         tags = [tags] if isinstance(tags, str) else list(tags or [])
-        tags = sorted(set(self._tag_names + tags + (["lora", "peft"] if hasattr(self.model, "peft_config") else [])))
-        records = self.iteration_records()
-        last = records[-1] if records else {}
-        lines = ["---", f"library_name: {'peft' if hasattr(self.model, 'peft_config') else 'transformers'}"]
-        if self.model_id:
-            lines.append(f"base_model: {self.model_id}")
-        lines += ["tags:"] + [f"- {t}" for t in tags] + ["---", "",
-                  f"# {model_name or Path(self.args.output_dir).name}", "",
-                  f"An agent for **{self._env_name()}** trained from `{self.model_id or 'a custom model'}` with "
-                  f"RICOL ([ricol-trl](https://github.com/ricol-trl/ricol-trl), on TRL), the method of "
-                  f"*{PAPER_TITLE}* (Chen et al., NeurIPS 2025): a reflector writes hindsight feedback for every "
-                  "step, the log-ratio of the policy with and without that feedback in its prompt is the advantage, "
-                  "and an advantage-weighted update distils the improvement into the weights.", "",
-                  "## Training", "",
-                  f"- iterations: {len(records)} of {self.args.num_iterations}, {self.args.episodes_per_iteration} episodes each",
-                  f"- advantage estimator: `{self.args.advantage_estimator}`, loss: `{self.args.loss_type}`, "
-                  f"alpha = {self.args.alpha}, beta = {self.args.beta}",
-                  f"- reflector: `{type(self.reflector).__name__ if self.reflector is not None else 'none'}`"]
-        if last:
-            lines.append(f"- last iteration: success rate {last.get('success_rate', 0):.1%}, "
-                         f"mean return {last.get('mean_return', 0):.3f}, mean length {last.get('mean_length', 0):.1f}")
-        evaluations = self._latest_evaluations()
-        if evaluations:
-            lines += ["", "## Evaluation", "", f"Greedy play on held-out episodes (reset seeds from {self.args.eval_seed}, "
-                      "never a training seed), to the environment's own step cap unless `eval_max_episode_steps` says "
-                      "otherwise:", ""] + evaluations
-        if (Path(self.args.output_dir) / "learning_curve.png").exists():
-            lines += ["", "## Learning curve", "", "![learning curve](learning_curve.png)"]
-        lines += ["", "## Citation", "", "```bibtex", CITATION, "```", ""]
+        tags = sorted(set(self._tag_names + tags + (["lora", "peft"] if peft else [])))
+        card = reporting.model_card(
+            name=model_name or Path(self.args.output_dir).name, library="peft" if peft else "transformers",
+            base_model=self.model_id, tags=tags, env_name=self._env_name(), records=self.iteration_records(),
+            num_iterations=self.args.num_iterations, episodes_per_iteration=self.args.episodes_per_iteration,
+            estimator=self.args.advantage_estimator, loss_type=self.args.loss_type, alpha=self.args.alpha,
+            beta=self.args.beta, reflector=type(self.reflector).__name__ if self.reflector is not None else "none",
+            evaluations=reporting.evaluation_lines(self.state.log_history), eval_seed=self.args.eval_seed,
+            learning_curve=(Path(self.args.output_dir) / "learning_curve.png").exists())
         os.makedirs(self.args.output_dir, exist_ok=True)
-        Path(self.args.output_dir, "README.md").write_text("\n".join(lines))
+        Path(self.args.output_dir, "README.md").write_text(card)
 
-    def _latest_evaluations(self) -> list[str]:
-        """One model-card line per evaluation kind logged (``eval``, ``eval_before``,
-        ``eval_after``, ...): its latest greedy success with the 95 % Wilson interval."""
-        from ..trajectories import success_interval
-
-        latest: dict[str, dict] = {}
-        for entry in self.state.log_history:
-            for key in entry:
-                if key.endswith("_success_rate") and key.startswith("eval") and f"{key[:-13]}_episodes" in entry:
-                    latest[key[: -len("_success_rate")]] = entry
-        lines = []
-        for prefix in sorted(latest):
-            entry = latest[prefix]
-            rate, n = float(entry[f"{prefix}_success_rate"]), int(entry[f"{prefix}_episodes"])
-            low, high = success_interval(rate, n)
-            when = {"eval_before": "before training", "eval_after": "after training"}.get(prefix, f"at step {entry.get('step', '?')}")
-            line = f"- {when}: success {rate:.1%} (95 % interval {low:.1%}-{high:.1%}) on {n} episodes"
-            if f"{prefix}_agreement_argmax" in entry:
-                line += f"; expert agreement (argmax) {float(entry[f'{prefix}_agreement_argmax']):.1%}"
-            lines.append(line)
-        return lines
-
-    def push_to_hub(self, *args, **kwargs):
+    def push_to_hub(self, commit_message: str | None = "End of training", blocking: bool = True,
+                    token: str | None = None, revision: str | None = None, private: bool | None = None, **kwargs):
         """``Trainer.push_to_hub`` (adapter, tokenizer, model card), leaving out the trajectories and
         the reflection cache unless ``hub_push_trajectories`` (a run's rows can be far larger than
         its adapter; push them as a dataset with ``load_trajectories``/``push_to_hub`` instead)."""
         if self.args.hub_push_trajectories:
-            return super().push_to_hub(*args, **kwargs)
-        import transformers.trainer as trainer_module
+            return super().push_to_hub(commit_message, blocking, token, revision, private, **kwargs)
+        # Trainer.push_to_hub uploads output_dir with a fixed ignore list and takes no argument to
+        # extend it: its steps, with huggingface_hub's upload_folder and RICOL's list
+        from huggingface_hub import upload_folder
 
-        original = trainer_module.hf_api
-
-        class _Api:
-            def __getattr__(self, name):
-                return getattr(original(), name)
-
-            def upload_folder(self, **upload):
-                upload["ignore_patterns"] = list(upload.get("ignore_patterns") or []) + [
-                    "trajectories*", "reflections-*.jsonl"]
-                return original().upload_folder(**upload)
-
-        trainer_module.hf_api = lambda: _Api()
-        try:
-            return super().push_to_hub(*args, **kwargs)
-        finally:
-            trainer_module.hf_api = original
+        self.callback_handler.on_push_begin(self.args, self.state, self.control)
+        token = token if token is not None else self.args.hub_token
+        if self.hub_model_id is None:
+            self.init_hf_repo(token=token, private=private)
+        self.save_model(_internal_call=True)
+        if not self.is_world_process_zero():
+            return None
+        model_name = kwargs.pop("model_name", None) or self.hub_model_id.split("/")[-1]
+        self.create_model_card(model_name=model_name, **kwargs)
+        self._finish_current_push()
+        return upload_folder(repo_id=self.hub_model_id, folder_path=self.args.output_dir, commit_message=commit_message,
+                             token=token, run_as_future=not blocking, revision=revision or self.args.hub_revision,
+                             ignore_patterns=["_*", "checkpoint-*", "trajectories*", "reflections-*.jsonl"])
 
     def _save_checkpoint(self, model, trial):
         run_dir = Path(self._get_output_dir(trial=trial))
@@ -1319,10 +1089,10 @@ class RICOLTrainer(Trainer):
                 rotate_checkpoints(output_dir=str(run_dir), save_total_limit=limit,
                                    best_model_checkpoint=self.state.best_model_checkpoint, use_mtime=True)
         except (OSError, RuntimeError) as error:
-            problem = _disk_failure(error, folder)
+            problem = storage.disk_failure(error, folder)
             if problem is None:
                 raise
-            if self.is_world_process_zero() and folder.exists() and not _complete_checkpoint(folder):
+            if self.is_world_process_zero() and folder.exists() and not storage.complete_checkpoint(folder):
                 shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
             last = last_complete_checkpoint(self.args.output_dir)
             raise RuntimeError(
@@ -1331,18 +1101,12 @@ class RICOLTrainer(Trainer):
                 "free space (or fix the folder) and rerun with resume_from_checkpoint=True") from error
 
     def _seal_checkpoint(self, folder: Path) -> None:
-        """Make the checkpoint just written durable (every process syncs its own RNG file, the
-        main one everything, ``trainer_state.json`` last), then write its manifest: a checkpoint
-        counts as complete only with it (:func:`last_complete_checkpoint`)."""
-        durable = self.args.durable_saves
-        if durable and not self.args.should_save:
+        """Make the checkpoint just written durable and complete: every process syncs its own RNG
+        file, then the main one seals the folder (:func:`storage.seal_checkpoint`)."""
+        if self.args.durable_saves and not self.args.should_save:
             own = folder / f"rng_state_{self.args.process_index}.pth"
             if own.is_file():
                 fsync_file(own)
         self.accelerator.wait_for_everyone()   # every process's files are in the folder
         if self.args.should_save:
-            if durable:
-                fsync_tree(folder, last=TRAINER_STATE)
-            _write_checkpoint_manifest(folder, durable)
-            if durable:
-                fsync_dir(folder.parent)
+            storage.seal_checkpoint(folder, durable=self.args.durable_saves)

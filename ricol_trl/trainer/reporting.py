@@ -1,0 +1,112 @@
+"""What a RICOL run reports: the learning-curve plot and the model card.
+
+Both are built from values the trainer hands over (the saved iteration records, the greedy
+evaluations, the Trainer's log history), so they can be rebuilt from a finished run's folder.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["PAPER_TITLE", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines"]
+
+PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
+CITATION = """@inproceedings{chen2025ricol,
+  title     = {Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models},
+  author    = {Chen and others},
+  booktitle = {Advances in Neural Information Processing Systems (NeurIPS)},
+  year      = {2025}
+}"""
+
+
+def plot_learning_curve(records: list[dict], evaluations: list[tuple[int, float]], iteration_end_steps: list[int],
+                        path: str | os.PathLike, title: str) -> Path:
+    """Success rate of the training rollouts (one point per iteration record) and of the greedy
+    evaluations ``(global_step, success_rate)`` against environment steps, saved as a PNG. An
+    evaluation at step s is placed at the environment steps of the iterations whose update had
+    ended by then (``iteration_end_steps``: the global step at which each one ended)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, total = [], 0.0
+    for record in records:
+        total += record.get("env_steps", 0.0)
+        steps.append(total)
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    ax.plot(steps, [r["success_rate"] for r in records], marker="o", label="training rollouts (sampled)")
+    finished = [0.0] + steps
+    evals = [(finished[sum(1 for end in iteration_end_steps if end <= step)], v) for step, v in evaluations]
+    if evals:
+        ax.plot([x for x, _ in evals], [v for _, v in evals], marker="s", linestyle="--", label="evaluation (greedy)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def evaluation_lines(log_history: list[dict]) -> list[str]:
+    """One model-card line per evaluation kind logged (``eval``, ``eval_before``,
+    ``eval_after``, ...): its latest greedy success with the 95 % Wilson interval."""
+    from ..trajectories import success_interval
+
+    latest: dict[str, dict] = {}
+    for entry in log_history:
+        for key in entry:
+            if key.endswith("_success_rate") and key.startswith("eval") and f"{key[:-13]}_episodes" in entry:
+                latest[key[: -len("_success_rate")]] = entry
+    lines = []
+    for prefix in sorted(latest):
+        entry = latest[prefix]
+        rate, n = float(entry[f"{prefix}_success_rate"]), int(entry[f"{prefix}_episodes"])
+        low, high = success_interval(rate, n)
+        when = {"eval_before": "before training", "eval_after": "after training"}.get(prefix, f"at step {entry.get('step', '?')}")
+        line = f"- {when}: success {rate:.1%} (95 % interval {low:.1%}-{high:.1%}) on {n} episodes"
+        if f"{prefix}_agreement_argmax" in entry:
+            line += f"; expert agreement (argmax) {float(entry[f'{prefix}_agreement_argmax']):.1%}"
+        lines.append(line)
+    return lines
+
+
+def model_card(*, name: str, library: str, base_model: str | None, tags: list[str], env_name: str,
+               records: list[dict], num_iterations: int, episodes_per_iteration: int, estimator: str,
+               loss_type: str, alpha: float, beta: float, reflector: str, evaluations: list[str],
+               eval_seed: int, learning_curve: bool) -> str:
+    """The model card (``README.md``) of a trained adapter: front matter with the tags and base
+    model, what was trained and how, the last iteration's figures, the held-out ``evaluations``
+    (:func:`evaluation_lines`), the learning curve when plotted, and the paper's citation."""
+    last = records[-1] if records else {}
+    lines = ["---", f"library_name: {library}"]
+    if base_model:
+        lines.append(f"base_model: {base_model}")
+    lines += ["tags:"] + [f"- {t}" for t in tags] + ["---", "",
+              f"# {name}", "",
+              f"An agent for **{env_name}** trained from `{base_model or 'a custom model'}` with "
+              f"RICOL ([ricol-trl](https://github.com/ricol-trl/ricol-trl), on TRL), the method of "
+              f"*{PAPER_TITLE}* (Chen et al., NeurIPS 2025): a reflector writes hindsight feedback for every "
+              "step, the log-ratio of the policy with and without that feedback in its prompt is the advantage, "
+              "and an advantage-weighted update distils the improvement into the weights.", "",
+              "## Training", "",
+              f"- iterations: {len(records)} of {num_iterations}, {episodes_per_iteration} episodes each",
+              f"- advantage estimator: `{estimator}`, loss: `{loss_type}`, alpha = {alpha}, beta = {beta}",
+              f"- reflector: `{reflector}`"]
+    if last:
+        lines.append(f"- last iteration: success rate {last.get('success_rate', 0):.1%}, "
+                     f"mean return {last.get('mean_return', 0):.3f}, mean length {last.get('mean_length', 0):.1f}")
+    if evaluations:
+        lines += ["", "## Evaluation", "", f"Greedy play on held-out episodes (reset seeds from {eval_seed}, "
+                  "never a training seed), to the environment's own step cap unless `eval_max_episode_steps` says "
+                  "otherwise:", ""] + evaluations
+    if learning_curve:
+        lines += ["", "## Learning curve", "", "![learning curve](learning_curve.png)"]
+    lines += ["", "## Citation", "", "```bibtex", CITATION, "```", ""]
+    return "\n".join(lines)
