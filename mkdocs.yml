@@ -96,6 +96,7 @@ nav:
       - ricol_trl.reflectors: api/reflectors.md
       - ricol_trl.ricl: api/ricl.md
       - ricol_trl.advantages: api/advantages.md
+      - ricol_trl.targets: api/targets.md
       - ricol_trl.losses: api/losses.md
       - ricol_trl.grpo: api/grpo.md
       - ricol_trl.models: api/models.md

@@ -40,13 +40,13 @@ from typing import Sequence
 import datasets
 import torch
 
-from .advantages import gigpo_advantages, monte_carlo_advantages, ricl_advantages, rwr_weights, token_ricl_advantages
+from .advantages import gigpo_advantages, monte_carlo_advantages, ricl_advantages, token_ricl_advantages
 from .prompts import with_feedback
 from .scoring import ActionScorer, uniform_logprobs, unusable_scores
+from .targets import ESTIMATORS
 
 __all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS", "GIGPO_ANCHORS", "TEACHER_DTYPE"]
 
-ESTIMATORS = ("ricl", "monte_carlo", "rwr", "gigpo")
 #: What identifies GiGPO's anchor states: the ``observation`` text (what the policy sees, GiGPO's
 #: own choice), or the true ``state`` (the ``env_state`` column without its step counter).
 GIGPO_ANCHORS = ("observation", "state")
@@ -221,7 +221,7 @@ def add_advantages(
     gigpo_mode: str = "mean_std_norm",
     gigpo_anchor: str = "observation",
 ) -> datasets.Dataset:
-    """Add advantage columns with one of :data:`ESTIMATORS`.
+    """Add advantage columns with one of :data:`ESTIMATORS` (all but ``"expert"``, which has none).
 
     * ``"ricl"`` (needs :func:`score_with_feedback`'s columns): per row
       ``advantages`` = beta (rho + log Z) over the action set averaged over feedback samples,
@@ -231,8 +231,8 @@ def add_advantages(
       action's token log-probs with feedback (the self-distillation teacher's).
     * ``"monte_carlo"``: ``advantage`` = return-to-go minus a baseline (``"batch"`` mean or the
       mean over rows of the same ``observation`` text, ``"state"``; ``None`` for none).
-    * ``"rwr"``: ``advantage`` = the reward-weighted-regression weight exp(G / beta), normalised
-      to mean 1 (a weight, not an advantage; stored in the same column for the trainer).
+    * ``"rwr"``: ``advantage`` = the return-to-go G it weighs by (reward-weighted regression has
+      no baseline: :mod:`ricol_trl.targets` turns it into the weight exp(G / beta) / mean).
     * ``"gigpo"``: ``advantage`` = GiGPO's A_E + w A_S (:func:`ricol_trl.advantages.gigpo_advantages`,
       ``gigpo_gamma``, ``gigpo_step_weight`` = w, ``gigpo_mode``), with ``episode_advantage`` and
       ``step_advantage`` beside it. Episode groups are the episodes with the same ``env_id`` and
@@ -241,6 +241,9 @@ def add_advantages(
       state (``env_state`` without its ``"step"`` counter), which tells apart states that look
       the same (two cells with the same view) but needs an environment that reports its state.
     """
+    if estimator == "expert":
+        raise ValueError("the 'expert' estimator has no advantage columns: its target is read off the reflector's "
+                         "optimal_actions (ricol_trl.targets.training_weights)")
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if not beta > 0:
@@ -252,7 +255,7 @@ def add_advantages(
         values = monte_carlo_advantages(dataset["return_to_go"], baseline=baseline, state_ids=state_ids)
         return _replace(dataset, {"advantage": values.tolist()})
     if estimator == "rwr":
-        return _replace(dataset, {"advantage": rwr_weights(dataset["return_to_go"], beta=beta).tolist()})
+        return _replace(dataset, {"advantage": [float(g) for g in dataset["return_to_go"]]})
 
     for column in ("logprobs_base", "logprobs_icl"):
         if column not in dataset.column_names:

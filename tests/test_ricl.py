@@ -92,8 +92,10 @@ def test_baseline_estimators(scored):
     mc = add_advantages(out, "monte_carlo")
     returns = torch.tensor(out["return_to_go"])
     assert torch.allclose(torch.tensor(mc["advantage"]), returns - returns.mean(), atol=1e-6)
-    rwr = add_advantages(out, "rwr", beta=2.0)
-    assert sum(rwr["advantage"]) / len(rwr) == pytest.approx(1.0, abs=1e-5)
+    rwr = add_advantages(out, "rwr", beta=2.0)   # RWR weighs by the return itself (its weight: ricol_trl.targets)
+    assert rwr["advantage"] == pytest.approx(out["return_to_go"])
+    with pytest.raises(ValueError, match="'expert' estimator has no advantage"):
+        add_advantages(out, "expert")
 
 
 def test_token_teacher_columns_and_vocabulary_teacher(scored):

@@ -321,29 +321,6 @@ def test_self_distill_trains_one_iteration_end_to_end(tmp_path, mode):
         assert not (folder / "teacher_logprobs.pt").exists()
 
 
-def test_training_weights_follow_the_equations(tmp_path):
-    trainer = trainer_for(tmp_path, alpha=0.3)
-    base = [[-1.0, -0.5, -2.0]]
-    icl = [[[-0.2, -2.0, -2.5]]]
-    data = datasets.Dataset.from_dict({"logprobs_base": [[float(v) - torch.logsumexp(torch.tensor(base[0]), 0).item() for v in base[0]]],
-                                       "logprobs_icl": [[[float(v) - torch.logsumexp(torch.tensor(icl[0][0]), 0).item() for v in icl[0][0]]]]})
-    weights = trainer._weights(data)
-    expected = ricl_target(torch.tensor(data["logprobs_base"]), torch.tensor(data["logprobs_icl"][0]), 0.3)
-    assert torch.allclose(torch.tensor(weights), expected, atol=1e-6)
-
-    trainer.args.loss_type, trainer.args.advantage_estimator = "token_awr", "monte_carlo"
-    data = datasets.Dataset.from_dict({"actions": [["go forward", "toggle"]] * 2, "action_index": [0, 1],
-                                       "advantage": [1.0, -1.0]})
-    weights = trainer._weights(data)
-    n0, n1 = len(trainer.scorer.completion_ids("go forward")), len(trainer.scorer.completion_ids("toggle"))
-    table = torch.zeros(2, max(n0, n1))
-    mask = torch.zeros(2, max(n0, n1), dtype=torch.bool)
-    table[0, :n0], table[1, :n1] = 1.0, -1.0
-    mask[0, :n0], mask[1, :n1] = True, True
-    expected = token_awr_weights(table, 0.3, 1.0, mask=mask, clip=20.0)
-    assert torch.allclose(torch.tensor(weights[0]), expected[0, :n0]) and torch.allclose(torch.tensor(weights[1]), expected[1, :n1])
-
-
 def test_kl_to_base_is_zero_before_training_and_logged(tmp_path):
     trainer = trainer_for(tmp_path, kl_coef=0.5, updates_per_iteration=3, num_iterations=2)
     trainer.train()

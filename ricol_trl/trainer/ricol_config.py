@@ -15,14 +15,14 @@ from transformers import TrainingArguments
 from ..advantages import GIGPO_MODES
 from ..losses import DISTILLATION_MODES, LOSS_TYPES
 from ..prompts import FEEDBACK_POSITIONS
-from ..ricl import ESTIMATORS, GIGPO_ANCHORS
+from ..ricl import GIGPO_ANCHORS
+from ..targets import ESTIMATORS
 from ..reflectors.workers import WORKERS
 
 __all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
 
-#: :data:`ricol_trl.ricl.ESTIMATORS` plus ``"expert"`` (the distillation ceiling: pi* read off the
-#: reflector's optimal actions, no advantage involved).
-ADVANTAGE_ESTIMATORS = ESTIMATORS[:1] + ("expert",) + ESTIMATORS[1:]
+#: the estimators ``advantage_estimator`` takes (:data:`ricol_trl.targets.ESTIMATORS`, the one list)
+ADVANTAGE_ESTIMATORS = ESTIMATORS
 
 
 @dataclass

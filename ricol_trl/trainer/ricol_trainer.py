@@ -39,7 +39,6 @@ from transformers import PreTrainedModel, Trainer, TrainerCallback, set_seed
 from accelerate.utils import gather_object
 from transformers.trainer_utils import rotate_checkpoints
 
-from ..advantages import expert_target, ricl_target, tilted_target, token_awr_weights
 from ..durability import fsync_file
 from ..envs import make_env
 from ..losses import (
@@ -57,6 +56,7 @@ from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, ScoringPolicy, collect_rollouts
 from ..scoring import ActionScorer, encode_prompt
+from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, summarize, validate_trajectories
 from . import reporting, storage
 from .ricol_config import RICOLConfig
@@ -64,7 +64,6 @@ from .storage import last_complete_checkpoint
 
 __all__ = ["RICOLTrainer", "last_complete_checkpoint"]
 
-WEIGHTS_COLUMN = "train_weights"
 
 
 class _Pacer(torch.utils.data.Dataset):
@@ -471,58 +470,19 @@ class RICOLTrainer(Trainer):
                 data = add_advantages(data, args.advantage_estimator, beta=args.beta, baseline=args.monte_carlo_baseline,
                                       gigpo_gamma=args.gigpo_gamma, gigpo_step_weight=args.gigpo_step_weight,
                                       gigpo_mode=args.gigpo_mode, gigpo_anchor=args.gigpo_anchor)
-            weights = self._weights(data)
+            weights = training_weights(data, estimator=args.advantage_estimator, loss_type=args.loss_type,
+                                       alpha=args.alpha, beta=args.beta, awr_clip=args.awr_clip,
+                                       completion_length=lambda action: len(self.scorer.completion_ids(action)))
             # a row whose scores held NaN/inf trains with zero weight instead of a NaN loss
             flagged = data["nonfinite_scores"] if "nonfinite_scores" in data.column_names else [False] * len(data)
-            broken = [r for r, w in enumerate(weights) if flagged[r] or not all(math.isfinite(v) for v in w)]
-            for r in broken:
-                weights[r] = [0.0] * len(weights[r])
-            self._nonfinite_rows = len(broken)
-            if broken:
-                warnings.warn(f"iteration {iteration}: {len(broken)} rows with non-finite scores get zero weight")
+            weights, self._nonfinite_rows = zero_nonfinite(weights, flagged)
+            if self._nonfinite_rows:
+                warnings.warn(f"iteration {iteration}: {self._nonfinite_rows} rows with non-finite scores get zero weight")
             data = data.add_column(WEIGHTS_COLUMN, weights)
         else:
             self._nonfinite_rows = 0
         times["time/score"] = time.perf_counter() - started
         return data, times
-
-    def _weights(self, data: datasets.Dataset) -> list[list[float]]:
-        """Training weights per row: pi*(.|x) over the action set, or per-token AWR weights."""
-        args = self.args
-        if args.advantage_estimator == "expert":
-            return expert_target(data["optimal_actions"], data["actions"])
-        if args.loss_type == "target" and "logprobs_policy" in data.column_names:   # icl_scorer="reference"
-            return [tilted_target(torch.tensor([policy]), torch.tensor([advantages]), args.alpha, args.beta)[0].tolist()
-                    for policy, advantages in zip(data["logprobs_policy"], data["advantages"])]
-        if args.loss_type == "target":
-            out = []
-            for base, icl in zip(data["logprobs_base"], data["logprobs_icl"]):
-                target = ricl_target(torch.tensor([base]), torch.tensor(icl)[:, None, :], args.alpha, renormalise=True)
-                out.append(target[0].tolist())
-            return out
-        # token_awr: the taken action's tokens; unmatched free-text answers (index -1) get none
-        lengths = [len(self.scorer.completion_ids(actions[i])) if i >= 0 else 0
-                   for actions, i in zip(data["actions"], data["action_index"])]
-        if args.loss_type == "self_distill":   # no weighting: 1 on every token (0 for rows with unusable scores)
-            return [[1.0] * n for n in lengths]
-        if args.advantage_estimator == "ricl":
-            per_token = [list(values) if i >= 0 else [] for values, i in zip(data["token_advantages"], data["action_index"])]
-        else:
-            per_token = [[a] * n for a, n in zip(data["advantage"], lengths)]
-        width = max(lengths) if lengths else 0
-        if width == 0:
-            return [[] for _ in lengths]
-        table = torch.zeros(len(lengths), width)
-        mask = torch.zeros(len(lengths), width, dtype=torch.bool)
-        for r, values in enumerate(per_token):
-            table[r, : len(values)] = torch.tensor(values, dtype=torch.float32)
-            mask[r, : len(values)] = True
-        if args.advantage_estimator == "rwr":
-            # RWR's column already holds the normalised weight exp(G / beta) / mean
-            weights = torch.where(mask, table.clamp(max=args.awr_clip), 0.0)
-        else:
-            weights = token_awr_weights(table, args.alpha, args.beta, mask=mask, clip=args.awr_clip)
-        return [weights[r, :n].tolist() for r, n in enumerate(lengths)]
 
     def _save_iteration(self, iteration: int, data: datasets.Dataset, record: dict) -> None:
         """:func:`storage.save_iteration` of this process's share of the iteration."""
