@@ -1,9 +1,10 @@
 """Multi-turn rollouts: N text environments side by side, one batched policy call per step.
 
-:func:`collect_rollouts` plays ``num_episodes`` episodes with ``num_envs`` environments live at
-once. At every step all live environments are prompted together (one batched scoring or
+:func:`run_rollouts` (and :func:`collect_rollouts`, its rows only) plays ``num_episodes`` episodes
+with ``num_envs`` environments live at once. At every step all live environments are prompted together (one batched scoring or
 generation call), each acts, and finished environments start the next episode until the quota is
-met. The result is a ``datasets.Dataset`` in the schema of :mod:`ricol_trl.trajectories`.
+met. The rows are a ``datasets.Dataset`` in the schema of :mod:`ricol_trl.trajectories`;
+:class:`Rollout` carries them with the episodes dropped and the decisions that fell back.
 
 Policies (anything with ``act(prompts, action_sets, greedy) -> list[Decision]``):
 
@@ -29,17 +30,21 @@ from .prompts import build_messages
 from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
-__all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "collect_rollouts", "RandomPolicy"]
+__all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "run_rollouts", "collect_rollouts", "Rollout",
+           "DroppedEpisode", "RandomPolicy"]
 
 
 @dataclass
 class Decision:
-    """One policy decision: the output text, the index of the action it names (-1: none), and
-    the log-probabilities over the action set (empty in free-text mode)."""
+    """One policy decision: the output text, the index of the action it names (-1: none), the
+    log-probabilities over the action set (empty in free-text mode), and whether it fell back to
+    a uniform draw."""
 
     text: str
     index: int
     logprobs: list[float] = field(default_factory=list)
+    #: taken uniformly because the policy's scores held NaN (the logprobs are then the uniform ones)
+    fallback: bool = False
 
 
 class ScoringPolicy:
@@ -80,7 +85,8 @@ class ScoringPolicy:
         decisions = []
         for b, action_set in enumerate(action_sets):
             logprobs = scores.logprobs[b, : len(action_set)]
-            if unusable_scores(logprobs):
+            fallback = unusable_scores(logprobs)
+            if fallback:
                 # a broken forward (NaN/inf logits): act uniformly and record that distribution,
                 # so nothing downstream sees NaN; counted in nonfinite_fallbacks
                 self.nonfinite_fallbacks += 1
@@ -89,7 +95,7 @@ class ScoringPolicy:
                 index = int(torch.argmax(logprobs))
             else:
                 index = int(torch.multinomial(logprobs.exp(), 1, generator=self.generator))
-            decisions.append(Decision(action_set[index], index, logprobs.tolist()))
+            decisions.append(Decision(action_set[index], index, logprobs.tolist(), fallback=bool(fallback)))
         return decisions
 
 
@@ -175,7 +181,115 @@ class _Slot:
     seen: set = field(default_factory=set)     # (state, prompt) keys already acted on, for stop_on_repeat
 
 
-def collect_rollouts(
+@dataclass
+class DroppedEpisode:
+    """An episode lost to its environment raising in ``reset`` or ``step``."""
+
+    episode: int
+    seed: int | None
+    error: str
+
+
+@dataclass
+class Rollout:
+    """What :func:`run_rollouts` produced: the rows (one per step, :mod:`ricol_trl.trajectories`'s
+    schema), the episodes dropped because their environment raised (each replaced by one on a
+    spare seed), and how many decisions were taken uniformly because the policy's scores held NaN
+    (:attr:`Decision.fallback`)."""
+
+    rows: datasets.Dataset
+    dropped: list[DroppedEpisode]
+    fallbacks: int
+
+
+class _Episodes:
+    """The bookkeeping of one :func:`run_rollouts` call: which episode each environment slot
+    plays, its rows so far, and the episodes finished, dropped and still to start."""
+
+    def __init__(self, specs, env_kwargs, num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar):
+        self.specs, self.env_kwargs, self.gamma = specs, env_kwargs, gamma
+        self.num_episodes, self.seed, self.seeds = num_episodes, seed, seeds
+        self.max_env_failures, self.on_episode_end, self.bar = max_env_failures, on_episode_end, bar
+        # one environment object per (slot, spec kind); reusing them across episodes avoids rebuilding
+        self.pool: dict[tuple[int, int], Any] = {}
+        self.slots: list[_Slot | None] = []
+        self.next_episode = 0
+        self.quota = num_episodes
+        self.rows: list[dict] = []
+        self.dropped: list[DroppedEpisode] = []
+        # a dropped episode is replaced by one more, on a seed no other episode of the call uses
+        self.spare_seed = (max(seeds) + 1) if seeds is not None and len(seeds) else seed + num_episodes
+        self.extra_seeds: list[int] = []
+
+    def fail(self, slot_index: int, episode: int, episode_seed, error: Exception) -> None:
+        """Drop ``episode`` (its environment raised): warn, rebuild that environment, and add a
+        replacement episode -- or stop the rollout past ``max_env_failures``."""
+        self.dropped.append(DroppedEpisode(episode, episode_seed, f"{type(error).__name__}: {error}"))
+        warnings.warn(f"episode {episode} (seed {episode_seed}) dropped: the environment raised "
+                      f"{type(error).__name__}: {error}")
+        broken = self.pool.pop((slot_index, episode % len(self.specs)), None)
+        if broken is not None and hasattr(broken, "close"):
+            try:
+                broken.close()
+            except Exception:
+                pass
+        if len(self.dropped) > self.max_env_failures:
+            raise RuntimeError(f"{len(self.dropped)} environment failures (more than max_env_failures="
+                               f"{self.max_env_failures}); last: {self.dropped[-1].error}") from error
+        self.extra_seeds.append(self.spare_seed)       # a replacement episode keeps the quota
+        self.spare_seed += 1
+        self.quota += 1
+
+    def start(self, slot_index: int) -> _Slot | None:
+        """Reset the slot's environment for the next episode (``None`` when all have started)."""
+        while self.next_episode < self.quota:
+            episode = self.next_episode
+            self.next_episode += 1
+            kind = episode % len(self.specs)
+            key = (slot_index, kind)
+            if episode < self.num_episodes:
+                episode_seed = int(self.seeds[episode]) if self.seeds is not None else self.seed + episode
+            else:
+                episode_seed = self.extra_seeds[episode - self.num_episodes]
+            if key not in self.pool:   # a bad id or factory is a configuration error: it raises
+                self.pool[key] = _make(self.specs[kind], self.env_kwargs)
+            env = self.pool[key]
+            try:
+                observation, info = env.reset(seed=episode_seed)
+            except Exception as error:
+                self.fail(slot_index, episode, episode_seed, error)
+                continue
+            if env.actions:   # a malformed action set is the environment's bug, not a fault: raise
+                try:
+                    validate_action_set(list(env.actions))
+                except ValueError as error:
+                    raise ValueError(f"environment {getattr(env, 'env_id', type(env).__name__)}: {error}") from None
+            return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
+        return None
+
+    def end(self, slot_index: int, success: bool) -> None:
+        """Fill in the returns of a finished episode, hand its rows over, start the next one."""
+        slot = self.slots[slot_index]
+        ret = 0.0
+        for row in reversed(slot.rows):
+            ret = row["reward"] + self.gamma * ret
+            row["return_to_go"] = ret
+            row["episode_success"] = success
+        if self.on_episode_end is not None:
+            self.on_episode_end(slot.rows)
+        self.rows.extend(slot.rows)
+        if self.bar is not None:
+            self.bar.update(1)
+        self.slots[slot_index] = self.start(slot_index)
+
+    def close(self) -> None:
+        for env in self.pool.values():
+            close = getattr(env, "close", None)
+            if close is not None:
+                close()
+
+
+def run_rollouts(
     policy,
     envs: EnvSpec | Sequence[EnvSpec],
     num_episodes: int,
@@ -192,10 +306,9 @@ def collect_rollouts(
     progress: bool = True,
     on_episode_end: Callable[[list[dict]], None] | None = None,
     max_env_failures: int = 10,
-    failures: list | None = None,
     stop_on_repeat: bool = False,
-) -> datasets.Dataset:
-    """Play ``num_episodes`` episodes and return one dataset row per step.
+) -> Rollout:
+    """Play ``num_episodes`` episodes; return their rows and what was lost on the way.
 
     Args:
         policy: a :class:`ScoringPolicy`, :class:`GenerationPolicy`, :class:`RandomPolicy` or
@@ -218,9 +331,9 @@ def collect_rollouts(
         progress: show a tqdm progress bar over episodes.
         on_episode_end: called with an episode's rows when it finishes (e.g. to stream to disk).
         max_env_failures: an environment that raises in ``reset`` or ``step`` loses that episode
-            (its rows are dropped, a warning says why, the next episode takes its slot); more than
-            this many failures stop the rollout with a ``RuntimeError`` naming the last one.
-        failures: a list that receives ``(episode, seed, error text)`` for each dropped episode.
+            (its rows are dropped, a warning says why, the next episode takes its slot; it is in
+            :attr:`Rollout.dropped`); more than this many failures stop the rollout with a
+            ``RuntimeError`` naming the last one.
         stop_on_repeat: greedy only: end an episode (truncated, unsuccessful) as soon as the
             environment's state (``info["state"]`` without its step counter) and the prompt are
             both the same as at an earlier step of it. A greedy policy then repeats the same
@@ -241,94 +354,19 @@ def collect_rollouts(
     specs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
     if not specs:
         raise ValueError("no environments given")
-    env_kwargs = dict(env_kwargs or {})
-    # One environment object per (slot, spec kind); reusing them across episodes avoids rebuilding.
-    pool: dict[tuple[int, int], Any] = {}
-    slots: list[_Slot] = []
-    next_episode = 0
-    finished = 0
-    total_steps = 0
-    rows_out: list[dict] = []
-
-    dropped: list = failures if failures is not None else []
-    # a dropped episode is replaced by one more, on a seed no other episode of the call uses
-    spare_seed = (max(seeds) + 1) if seeds is not None and len(seeds) else seed + num_episodes
-    extra_seeds: list[int] = []
-    num_quota = num_episodes
-
-    def fail(slot_index: int, episode: int, episode_seed, error: Exception) -> None:
-        nonlocal spare_seed, num_quota
-        dropped.append((episode, episode_seed, f"{type(error).__name__}: {error}"))
-        warnings.warn(f"episode {episode} (seed {episode_seed}) dropped: the environment raised "
-                      f"{type(error).__name__}: {error}")
-        broken = pool.pop((slot_index, episode % len(specs)), None)   # rebuilt for the next episode
-        if broken is not None and hasattr(broken, "close"):
-            try:
-                broken.close()
-            except Exception:
-                pass
-        if len(dropped) > max_env_failures:
-            raise RuntimeError(f"{len(dropped)} environment failures (more than max_env_failures="
-                               f"{max_env_failures}); last: {dropped[-1][2]}") from error
-        extra_seeds.append(spare_seed)       # a replacement episode keeps the quota
-        spare_seed += 1
-        num_quota += 1
-
-    def start(slot_index: int) -> _Slot | None:
-        nonlocal next_episode
-        while next_episode < num_quota:
-            episode = next_episode
-            next_episode += 1
-            kind = episode % len(specs)
-            key = (slot_index, kind)
-            if episode < num_episodes:
-                episode_seed = int(seeds[episode]) if seeds is not None else seed + episode
-            else:
-                episode_seed = extra_seeds[episode - num_episodes]
-            if key not in pool:   # a bad id or factory is a configuration error: it raises
-                pool[key] = _make(specs[kind], env_kwargs)
-            env = pool[key]
-            try:
-                observation, info = env.reset(seed=episode_seed)
-            except Exception as error:
-                fail(slot_index, episode, episode_seed, error)
-                continue
-            if env.actions:   # a malformed action set is the environment's bug, not a fault: raise
-                try:
-                    validate_action_set(list(env.actions))
-                except ValueError as error:
-                    raise ValueError(f"environment {getattr(env, 'env_id', type(env).__name__)}: {error}") from None
-            return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
-        return None
-
-    def end_episode(slot_index: int, success: bool) -> None:
-        """Fill in the returns of a finished episode, hand its rows over, start the next one."""
-        nonlocal finished
-        slot = slots[slot_index]
-        ret = 0.0
-        for row in reversed(slot.rows):
-            ret = row["reward"] + gamma * ret
-            row["return_to_go"] = ret
-            row["episode_success"] = success
-        if on_episode_end is not None:
-            on_episode_end(slot.rows)
-        rows_out.extend(slot.rows)
-        finished += 1
-        if bar is not None:
-            bar.update(1)
-        slots[slot_index] = start(slot_index)
-
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_episodes, desc="episodes", unit="ep")
+    book = _Episodes(specs, dict(env_kwargs or {}), num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar)
+    total_steps = fallbacks = 0
     try:
         for i in range(min(num_envs, num_episodes)):
-            slots.append(start(i))
-        while any(slot is not None for slot in slots):
+            book.slots.append(book.start(i))
+        while any(slot is not None for slot in book.slots):
             live, prompts, action_sets = [], [], []
-            for i, slot in enumerate(slots):
+            for i, slot in enumerate(book.slots):
                 if slot is None:
                     continue
                 feedback = None
@@ -341,7 +379,7 @@ def collect_rollouts(
                     key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt))
                     if key in slot.seen:   # a greedy cycle: the rest of the episode repeats it
                         slot.rows[-1]["truncated"] = True
-                        end_episode(i, success=False)
+                        book.end(i, success=False)
                         continue
                     slot.seen.add(key)
                 live.append(i)
@@ -356,13 +394,14 @@ def collect_rollouts(
                 bar.set_postfix(steps=total_steps, live=len(live), refresh=False)
                 bar.refresh()
             for i, prompt, action_set, decision in zip(live, prompts, action_sets, decisions):
-                slot = slots[i]
+                slot = book.slots[i]
+                fallbacks += int(getattr(decision, "fallback", False))
                 text = decision.text
                 try:
                     next_observation, reward, terminated, truncated, info = slot.env.step(text)
                 except Exception as error:
-                    fail(i, slot.episode, slot.seed, error)
-                    slots[i] = start(i)
+                    book.fail(i, slot.episode, slot.seed, error)
+                    book.slots[i] = book.start(i)
                     continue
                 step = len(slot.rows)
                 if max_episode_steps is not None and step + 1 >= max_episode_steps and not terminated:
@@ -397,13 +436,17 @@ def collect_rollouts(
                 slot.observation = next_observation
                 slot.state = info.get("state")
                 if terminated or truncated:
-                    end_episode(i, success=bool(info.get("success", reward > 0 and terminated)))
+                    book.end(i, success=bool(info.get("success", reward > 0 and terminated)))
     finally:
         if bar is not None:
             bar.close()
-        for env in pool.values():
-            close = getattr(env, "close", None)
-            if close is not None:
-                close()
-    rows_out.sort(key=lambda row: (row["episode_id"], row["step"]))
-    return datasets.Dataset.from_list(rows_out, features=FEATURES)
+        book.close()
+    book.rows.sort(key=lambda row: (row["episode_id"], row["step"]))
+    return Rollout(datasets.Dataset.from_list(book.rows, features=FEATURES), book.dropped, fallbacks)
+
+
+def collect_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, **kwargs) -> datasets.Dataset:
+    """Play ``num_episodes`` episodes and return one dataset row per step: the rows of
+    :func:`run_rollouts` (same arguments), for when the dropped episodes and fallbacks are not
+    needed."""
+    return run_rollouts(policy, envs, num_episodes, **kwargs).rows

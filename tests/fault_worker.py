@@ -144,11 +144,11 @@ def install(killer: _Killer) -> None:
 
     original_metrics = RICOLTrainer._metrics
 
-    def metrics(self, data):
+    def metrics(self, *args, **kwargs):
         if killer.reached("collective"):   # the other processes are inside the reduce by the time this one dies
             time.sleep(3)
             killer.now()
-        return original_metrics(self, data)
+        return original_metrics(self, *args, **kwargs)
 
     RICOLTrainer._metrics = metrics
 

@@ -7,7 +7,7 @@ import torch
 from ricol_trl.envs import make_env
 from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import FEEDBACK_HEADER
-from ricol_trl.rollout import Decision, GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts
+from ricol_trl.rollout import Decision, GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts, run_rollouts
 from ricol_trl.scoring import uniform_logprobs
 from ricol_trl.trajectories import (
     FEATURES,
@@ -243,12 +243,13 @@ class _FlakyKeyDoor:
 
 
 def test_an_environment_that_raises_loses_only_that_episode():
-    failures = []
     factory = lambda: _FlakyKeyDoor(bad_reset={1}, bad_step={3})  # noqa: E731
     with pytest.warns(UserWarning, match="dropped"):
-        ds = collect_rollouts(RandomPolicy(seed=0), factory, num_episodes=5, num_envs=2, seed=0,
-                              max_episode_steps=4, progress=False, failures=failures)
-    assert sorted((e, s) for e, s, _ in failures) == [(1, 1), (3, 3)]
+        rollout = run_rollouts(RandomPolicy(seed=0), factory, num_episodes=5, num_envs=2, seed=0,
+                               max_episode_steps=4, progress=False)
+    ds = rollout.rows
+    assert sorted((d.episode, d.seed) for d in rollout.dropped) == [(1, 1), (3, 3)] and rollout.fallbacks == 0
+    assert "OSError" in rollout.dropped[0].error or "RuntimeError" in rollout.dropped[0].error
     seeds = sorted(set(ds["seed"]))
     assert 1 not in seeds and 3 not in seeds
     assert len(seeds) == 5               # replacement episodes keep the quota

@@ -54,7 +54,7 @@ from ..losses import (
 from ..models import CHATML_TEMPLATE, load_model, preferred_precision
 from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
-from ..rollout import RandomPolicy, ScoringPolicy, collect_rollouts
+from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
 from ..scoring import ActionScorer, encode_prompt
 from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, summarize, validate_trajectories
@@ -320,9 +320,6 @@ class RICOLTrainer(Trainer):
         self._step_metrics: dict[str, list[float]] = {}
         self.skipped_nonfinite_steps = 0      # micro-batches whose loss was NaN/inf
         self.skipped_nonfinite_updates = 0    # optimizer steps whose gradient was NaN/inf
-        self._env_failures = 0
-        self._nonfinite_fallbacks = 0
-        self._nonfinite_rows = 0
         self._reflection_cache: ReflectionCache | None = None
         self._agreement_data: datasets.Dataset | None = None
         self._fit_rows: list[dict] = []   # a few trained rows, to measure KL(pi* || pi_theta) after the update
@@ -379,24 +376,20 @@ class RICOLTrainer(Trainer):
         return [seed for c in range(0, len(groups), kinds) for _ in range(args.group_size) for seed in groups[c : c + kinds]]
 
     def _rollout(self, envs, seeds: list[int], greedy: bool, prefix: str, seed: int,
-                 max_episode_steps: int | None) -> datasets.Dataset:
+                 max_episode_steps: int | None) -> Rollout:
         if not seeds:
-            return datasets.Dataset.from_list([], features=FEATURES)
-        policy = ScoringPolicy(self.scorer, seed=seed)
-        failures: list = []
-        data = collect_rollouts(
-            policy, envs, num_episodes=len(seeds), num_envs=self.args.num_envs, seeds=seeds,
-            history_window=self.args.history_window, greedy=greedy,
+            return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
+        return run_rollouts(
+            ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
+            seeds=seeds, history_window=self.args.history_window, greedy=greedy,
             max_episode_steps=max_episode_steps, episode_id_prefix=prefix,
             env_kwargs=self.args.env_kwargs, progress=not self.args.disable_tqdm,
-            max_env_failures=self.args.max_env_failures, failures=failures, stop_on_repeat=greedy,
+            max_env_failures=self.args.max_env_failures, stop_on_repeat=greedy,
         )
-        self._env_failures = len(failures)
-        self._nonfinite_fallbacks = policy.nonfinite_fallbacks
-        return data
 
-    def _build_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict[str, float]]:
-        """Collect, reflect, score and weight one iteration's rows; return them and timings."""
+    def _build_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict[str, float], dict[str, int]]:
+        """Collect, reflect, score and weight one iteration's rows; return them, the timings and
+        the fault counts (environment failures, NaN fallbacks while acting, rows zeroed)."""
         args = self.args
         self.scorer.clear_cache()  # the weights changed since the last iteration
         times = {}
@@ -406,13 +399,14 @@ class RICOLTrainer(Trainer):
             if args.world_size > 1:
                 data = data.shard(args.world_size, args.process_index, contiguous=True)
             recorded_policy = False
-            self._env_failures = self._nonfinite_fallbacks = 0
+            counts = {"env_failures": 0, "nonfinite_fallbacks": 0}
         else:
             seeds = self._training_seeds(iteration)
-            data = self._rollout(self.env, seeds, greedy=False, prefix=f"it{iteration:04d}-r{args.process_index}-",
-                                 seed=args.seed + 7919 * iteration + args.process_index,
-                                 max_episode_steps=args.max_episode_steps)
-            recorded_policy = True
+            rollout = self._rollout(self.env, seeds, greedy=False, prefix=f"it{iteration:04d}-r{args.process_index}-",
+                                    seed=args.seed + 7919 * iteration + args.process_index,
+                                    max_episode_steps=args.max_episode_steps)
+            data, recorded_policy = rollout.rows, True
+            counts = {"env_failures": len(rollout.dropped), "nonfinite_fallbacks": rollout.fallbacks}
         times["time/rollout"] = time.perf_counter() - started
 
         started = time.perf_counter()
@@ -475,14 +469,14 @@ class RICOLTrainer(Trainer):
                                        completion_length=lambda action: len(self.scorer.completion_ids(action)))
             # a row whose scores held NaN/inf trains with zero weight instead of a NaN loss
             flagged = data["nonfinite_scores"] if "nonfinite_scores" in data.column_names else [False] * len(data)
-            weights, self._nonfinite_rows = zero_nonfinite(weights, flagged)
-            if self._nonfinite_rows:
-                warnings.warn(f"iteration {iteration}: {self._nonfinite_rows} rows with non-finite scores get zero weight")
+            weights, counts["nonfinite_rows"] = zero_nonfinite(weights, flagged)
+            if counts["nonfinite_rows"]:
+                warnings.warn(f"iteration {iteration}: {counts['nonfinite_rows']} rows with non-finite scores get zero weight")
             data = data.add_column(WEIGHTS_COLUMN, weights)
         else:
-            self._nonfinite_rows = 0
+            counts["nonfinite_rows"] = 0
         times["time/score"] = time.perf_counter() - started
-        return data, times
+        return data, times, counts
 
     def _save_iteration(self, iteration: int, data: datasets.Dataset, record: dict) -> None:
         """:func:`storage.save_iteration` of this process's share of the iteration."""
@@ -554,7 +548,7 @@ class RICOLTrainer(Trainer):
             self._check_free_space(iteration)
             if self.args.agreement_states:   # pi_k, before its rollout
                 agreement = self.expert_agreement()
-            data, times = self._build_iteration(iteration)
+            data, times, counts = self._build_iteration(iteration)
         self._buffer = self._rows(data)
         self._fit_rows = self._fit_sample(data)
         if record is None:
@@ -562,7 +556,7 @@ class RICOLTrainer(Trainer):
             if self.args.world_size > 1:   # every rank takes as many steps as the one with most rows
                 steps = int(self.accelerator.reduce(torch.tensor(steps, device=self.accelerator.device), reduction="max"))
             record = {"iteration": iteration, "update_steps": steps, "rows": len(self._buffer),
-                      **self._metrics(data), **self._kl_to_base(data), **times, **agreement}
+                      **self._metrics(data, counts), **self._kl_to_base(data), **times, **agreement}
             if self._fit_rows:
                 record["fit/kl_target_before"] = self._fit_kl([r["logp_before"] for r in self._fit_rows])
             if self.args.save_trajectories:
@@ -636,9 +630,10 @@ class RICOLTrainer(Trainer):
                 rows.append(row)
         return rows
 
-    def _metrics(self, data: datasets.Dataset) -> dict[str, float]:
+    def _metrics(self, data: datasets.Dataset, counts: dict[str, int]) -> dict[str, float]:
         """Iteration metrics summed over processes: episodes, success, return, length, invalid
-        actions, advantage mean/std, feedback coverage, reflector failures, KL(pi || pi')."""
+        actions, advantage mean/std, feedback coverage, reflector failures, KL(pi || pi'), and
+        the fault ``counts`` (``env_failures``, ``nonfinite_fallbacks``, ``nonfinite_rows``)."""
         # the per-process episode summary, turned back into sums so processes can be added up
         summary = summarize(data)
         n_episodes, steps = summary["episodes"], len(data)
@@ -654,7 +649,7 @@ class RICOLTrainer(Trainer):
             sum(advantage), sum(a * a for a in advantage), len(advantage),
             sum(1 for f in feedback if any(f)), sum(data["reflector_errors"]) if has("reflector_errors") else 0,
             sum(data["log_z"]) if has("log_z") else 0.0, len(data["log_z"]) if has("log_z") else 0,
-            self._env_failures, self._nonfinite_fallbacks, self._nonfinite_rows,
+            counts.get("env_failures", 0), counts.get("nonfinite_fallbacks", 0), counts.get("nonfinite_rows", 0),
         ], dtype=torch.float64)
         if self.args.world_size > 1:
             totals = self.accelerator.reduce(totals.to(self.accelerator.device), reduction="sum").cpu()
@@ -931,9 +926,9 @@ class RICOLTrainer(Trainer):
         self.scorer.clear_cache()
         started = time.perf_counter()
         seeds = self._seeds(0, self.args.eval_episodes, self.args.eval_seed)
-        data = self._rollout(self.eval_env, seeds, greedy=True, prefix=f"eval-r{self.args.process_index}-", seed=self.args.seed,
-                             max_episode_steps=self.args.eval_max_episode_steps)
-        stats = self._metrics(data)
+        rollout = self._rollout(self.eval_env, seeds, greedy=True, prefix=f"eval-r{self.args.process_index}-",
+                                seed=self.args.seed, max_episode_steps=self.args.eval_max_episode_steps)
+        stats = self._metrics(rollout.rows, {"env_failures": len(rollout.dropped), "nonfinite_fallbacks": rollout.fallbacks})
         keep = ("episodes", "env_steps", "success_rate", "mean_return", "mean_length", "invalid_action_rate")
         metrics = {f"{metric_key_prefix}_{k}": stats[k] for k in keep}
         if self.args.agreement_states:
