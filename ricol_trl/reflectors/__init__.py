@@ -19,15 +19,9 @@ makes reflections reproducible and cheap to recompute. See ``docs/reflectors.md`
 
 from .babaisai import BabaIsAIReflector
 from .babyai import BABYAI_ACTIONS, BabyAIHindsightReflector, BabyAIPlan, plan_babyai
-from .base import (
-    FEEDBACK_COLUMNS,
-    HindsightView,
-    Reflection,
-    ReflectionCache,
-    Reflector,
-    hindsight_views,
-    reflect_dataset,
-)
+from .base import HindsightView, Reflection, Reflector, hindsight_views
+from .cache import ReflectionCache
+from .dataset import FEEDBACK_COLUMNS, reflect_dataset
 from .hf import HFReflector
 from .keydoor import KeyDoorHindsightReflector
 from .noisy import NoisyReflector

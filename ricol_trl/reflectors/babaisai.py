@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from .base import HindsightView, Reflection, Reflector, _action_of
+from .base import HindsightView, Reflection, Reflector, action_of
 
 __all__ = ["BabaIsAIReflector"]
 
@@ -50,7 +50,7 @@ class BabaIsAIReflector(Reflector):
 
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
-        return json.dumps([view.row.get("env_state", ""), _action_of(view.row)])
+        return json.dumps([view.row.get("env_state", ""), action_of(view.row)])
 
     @staticmethod
     def _state(row: dict[str, Any]) -> dict[str, Any] | None:
@@ -78,7 +78,7 @@ class BabaIsAIReflector(Reflector):
         when it is the expert's recommendation, else the same phrasing built around a winning plan
         that starts with ``recommended_action`` (for :class:`~ricol_trl.reflectors.NoisyReflector`)."""
         state = self._state(row)
-        taken = _action_of(row).strip().lower()
+        taken = action_of(row).strip().lower()
         plan, optimal = self._plan(state)
         if plan and recommended_action == self._recommend(taken, plan, optimal):
             text = self.expert.feedback_for_state(state, taken)
@@ -105,7 +105,7 @@ class BabaIsAIReflector(Reflector):
         state = self._state(row)
         if state is None:
             return Reflection(feedback=None, raw=json.dumps({"error": "no env_state"}))
-        taken = _action_of(row).strip().lower()
+        taken = action_of(row).strip().lower()
         try:
             plan, optimal = self._plan(state)
             feedback = self.expert.feedback_for_state(state, taken)

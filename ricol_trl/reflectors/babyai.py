@@ -41,7 +41,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from .base import HindsightView, Reflection, Reflector, _action_of
+from .base import HindsightView, Reflection, Reflector, action_of
 
 __all__ = ["BabyAIPlan", "plan_babyai", "in_view", "BabyAIHindsightReflector", "BABYAI_ACTIONS"]
 
@@ -656,7 +656,7 @@ class BabyAIHindsightReflector(Reflector):
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
         row = view.row
-        return json.dumps([row.get("env_state", ""), _action_of(row), bool(row.get("valid_action", True)), row.get("action", "")])
+        return json.dumps([row.get("env_state", ""), action_of(row), bool(row.get("valid_action", True)), row.get("action", "")])
 
     # -- analysis -----------------------------------------------------------------------------
 
@@ -709,7 +709,7 @@ class BabyAIHindsightReflector(Reflector):
         best = self.optimal_actions(row["env_state"])
         if not best:
             return None
-        taken = _action_of(row)
+        taken = action_of(row)
         if taken in best:
             return taken
         return next(a for a in PREFERENCE if a in best)
@@ -724,7 +724,7 @@ class BabyAIHindsightReflector(Reflector):
         if focus is None:
             return "The mission is already complete."
         rec = BABYAI_ACTIONS.index(recommended_action)
-        taken = _action_of(row)
+        taken = action_of(row)
         if self.style != "action" and recommended_action == SEARCH_ACTION and self.searching(row["env_state"]):
             # the planner's reasons say where the object is, which the agent cannot see
             if self.style == "brief":

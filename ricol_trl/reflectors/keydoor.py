@@ -6,7 +6,7 @@ import json
 import re
 from typing import Any
 
-from .base import HindsightView, Reflection, Reflector, _action_of
+from .base import HindsightView, Reflection, Reflector, action_of
 from .babyai import STYLES
 
 __all__ = ["KeyDoorHindsightReflector"]
@@ -72,7 +72,7 @@ class KeyDoorHindsightReflector(Reflector):
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
         row = view.row
-        return json.dumps([row.get("env_state", ""), _action_of(row), list(row.get("actions") or []), self._length(row)])
+        return json.dumps([row.get("env_state", ""), action_of(row), list(row.get("actions") or []), self._length(row)])
 
     # -- analysis -----------------------------------------------------------------------------
 
@@ -149,7 +149,7 @@ class KeyDoorHindsightReflector(Reflector):
             raise ValueError("row has no key-door env_state")
         length = self._length(row)
         pickup = "pick up" in (row.get("actions") or [])
-        taken = _action_of(row)
+        taken = action_of(row)
         if self.style == "action":
             return f"'{recommended_action}' is the best action here."
         effect = self._effect(recommended_action, state, length, pickup)

@@ -7,7 +7,8 @@ import json
 import random
 from typing import Any, Sequence
 
-from .base import Reflection, Reflector, ReflectionCache, hindsight_views
+from .base import Reflection, Reflector, hindsight_views
+from .cache import ReflectionCache
 
 __all__ = ["NoisyReflector"]
 

@@ -16,9 +16,10 @@ import re
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Sequence
 
-from .base import HindsightView, Reflection, Reflector, _action_of
+from .base import HindsightView, Reflection, Reflector, action_of
 
 __all__ = [
+    "cut_feedback",
     "PromptTemplate",
     "DEFAULT_TEMPLATE",
     "DEFAULT_SYSTEM",
@@ -125,7 +126,7 @@ class PromptTemplate:
                 self.step_line.format(
                     k=row.get("step", ""),
                     observation=_flat(row.get("observation", "")),
-                    action=_action_of(row),
+                    action=action_of(row),
                     reward=f"{float(row.get('reward', 0.0)):g}",
                 )
             )
@@ -218,7 +219,9 @@ def _strip_quotes(text: str) -> str:
     return text
 
 
-def _cut(text: str, max_chars: int) -> str:
+def cut_feedback(text: str, max_chars: int) -> str:
+    """``text`` cut to at most ``max_chars`` characters at its last sentence end (or word
+    boundary, then ``"..."``): the feedback that goes into a prompt, whatever the reflector."""
     if len(text) <= max_chars:
         return text
     head = text[:max_chars]
@@ -276,7 +279,7 @@ def parse_feedback(text: str | None, max_chars: int = DEFAULT_MAX_FEEDBACK_CHARS
     text = " ".join(text.split())
     if not text or _is_garbage(text):
         return None
-    return _cut(text, max_chars)
+    return cut_feedback(text, max_chars)
 
 
 _STEP_LINE = re.compile(r"^\s*[*_#\-\s]*step\s+(\d+)\s*[*_]*\s*[:.)\-]\s*(.*)$", re.IGNORECASE)
