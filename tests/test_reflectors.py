@@ -778,3 +778,16 @@ def test_babaisai_adapter_on_a_real_episode():
             assert f"'{row['feedback_action'][0]}'" in row["feedback"][0]
     flipped = NoisyReflector(reflector, accuracy=0.0).reflect([ds.to_list()])[0]
     assert all(r.flipped and r.recommended_action not in (r.optimal_actions or []) for r in flipped)
+
+
+def test_the_scripted_experts_share_one_base_and_keep_their_cache_keys():
+    from ricol_trl.reflectors import BabaIsAIReflector, ScriptedReflector
+
+    experts = [BabyAIHindsightReflector(style="action", unseen="search"), KeyDoorHindsightReflector(), BabaIsAIReflector()]
+    assert all(isinstance(e, ScriptedReflector) for e in experts)
+    # the fingerprint (part of every cache key) is what each class wrote before the shared base
+    assert json.loads(experts[0].fingerprint()) == {"name": "babyai-hindsight", "version": 1, "style": "action",
+                                                    "unseen": "search"}
+    assert experts[1].fingerprint() == json.dumps({"name": "keydoor-hindsight", "version": 1, "length": None,
+                                                   "style": "brief"}, sort_keys=True)
+    assert json.loads(experts[2].fingerprint())["expert"]["max_nodes"] > 0

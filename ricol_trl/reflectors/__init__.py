@@ -19,7 +19,7 @@ makes reflections reproducible and cheap to recompute. See ``docs/reflectors.md`
 
 from .babaisai import BabaIsAIReflector
 from .babyai import BABYAI_ACTIONS, BabyAIHindsightReflector, BabyAIPlan, plan_babyai
-from .base import HindsightView, Reflection, Reflector, hindsight_views
+from .base import HindsightView, Reflection, Reflector, ScriptedReflector, hindsight_views
 from .cache import ReflectionCache
 from .dataset import FEEDBACK_COLUMNS, reflect_dataset
 from .hf import HFReflector
@@ -45,6 +45,7 @@ __all__ = [
     "Reflection",
     "HindsightView",
     "Reflector",
+    "ScriptedReflector",
     "ReflectionCache",
     "hindsight_views",
     "reflect_dataset",

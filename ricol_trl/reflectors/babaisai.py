@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from .base import HindsightView, Reflection, Reflector, action_of
+from .base import Reflection, ScriptedReflector, action_of
 
 __all__ = ["BabaIsAIReflector"]
 
 
-class BabaIsAIReflector(Reflector):
+class BabaIsAIReflector(ScriptedReflector):
     """Scripted hindsight feedback for BabaIsAI, wrapping
     :class:`ricol_trl.envs.babaisai.expert.BabaIsAIHindsightReflector` (imported on first use).
 
@@ -27,8 +27,6 @@ class BabaIsAIReflector(Reflector):
     """
 
     name = "babaisai-hindsight"
-    deterministic = True
-    version = 1
 
     def __init__(self, expert: Any = None, **expert_kwargs: Any):
         self._expert = expert
@@ -43,21 +41,10 @@ class BabaIsAIReflector(Reflector):
             self._expert = BabaIsAIHindsightReflector(**self._expert_kwargs)
         return self._expert
 
-    def fingerprint(self) -> str:
-        """Name, wording version and settings."""
-        config = {k: v for k, v in vars(self.expert).items() if isinstance(v, (int, float, str, bool)) and not k.startswith("_")}
-        return json.dumps({"name": self.name, "version": self.version, "expert": config}, sort_keys=True, default=str)
-
-    def step_input(self, view: HindsightView) -> str:
-        """What the expert reads: the state at step t and the action taken there."""
-        return json.dumps([view.row.get("env_state", ""), action_of(view.row)])
-
-    @staticmethod
-    def _state(row: dict[str, Any]) -> dict[str, Any] | None:
-        text = row.get("env_state") or ""
-        if not text:
-            return None
-        return json.loads(text) if isinstance(text, str) else dict(text)
+    def settings(self) -> dict[str, Any]:
+        """The expert's plain settings (its search budget)."""
+        return {"expert": {k: v for k, v in vars(self.expert).items()
+                           if isinstance(v, (int, float, str, bool)) and not k.startswith("_")}}
 
     def _plan(self, state: dict[str, Any]) -> tuple[list[str] | None, list[str] | None]:
         """(a winning plan or None, the optimal first actions or None)."""
@@ -77,7 +64,7 @@ class BabaIsAIReflector(Reflector):
         """Feedback for the row's state recommending ``recommended_action``: the expert's own text
         when it is the expert's recommendation, else the same phrasing built around a winning plan
         that starts with ``recommended_action`` (for :class:`~ricol_trl.reflectors.NoisyReflector`)."""
-        state = self._state(row)
+        state = self.state_of(row)
         taken = action_of(row).strip().lower()
         plan, optimal = self._plan(state)
         if plan and recommended_action == self._recommend(taken, plan, optimal):
@@ -102,7 +89,7 @@ class BabaIsAIReflector(Reflector):
 
     def reflect_row(self, row: dict[str, Any]) -> Reflection:
         """The reflection for one row."""
-        state = self._state(row)
+        state = self.state_of(row)
         if state is None:
             return Reflection(feedback=None, raw=json.dumps({"error": "no env_state"}))
         taken = action_of(row).strip().lower()
@@ -116,10 +103,6 @@ class BabaIsAIReflector(Reflector):
             return Reflection(feedback=None, raw=raw)
         recommended = self._recommend(taken, plan, optimal)
         return Reflection(feedback=feedback, raw=raw, recommended_action=recommended, optimal_actions=optimal)
-
-    def reflect_views(self, views: list[HindsightView], sample: int = 0) -> list[Reflection]:
-        """:meth:`reflect_row` of every view's step (the expert needs only step t)."""
-        return [self.reflect_row(view.row) for view in views]
 
     def __repr__(self) -> str:
         return "BabaIsAIReflector()"

@@ -41,7 +41,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from .base import HindsightView, Reflection, Reflector, action_of
+from .base import HindsightView, Reflection, ScriptedReflector, action_of
 
 __all__ = ["BabyAIPlan", "plan_babyai", "in_view", "BabyAIHindsightReflector", "BABYAI_ACTIONS"]
 
@@ -580,7 +580,7 @@ def _mistake_reason(world: _World, s: tuple, a: int) -> str:
     return ""
 
 
-class BabyAIHindsightReflector(Reflector):
+class BabyAIHindsightReflector(ScriptedReflector):
     """Scripted hindsight expert for BabyAI-Text (the paper's hand-crafted feedback, section 6.6).
 
     Args:
@@ -634,9 +634,6 @@ class BabyAIHindsightReflector(Reflector):
     """
 
     name = "babyai-hindsight"
-    deterministic = True
-    #: Bumped whenever the planner or the wording changes (part of the cache key).
-    version = 1
 
     def __init__(self, style: str = "brief", unseen: str = "plan", max_states: int = 200_000, cache_size: int = 4096):
         if style not in STYLES:
@@ -649,9 +646,9 @@ class BabyAIHindsightReflector(Reflector):
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[str, list] = OrderedDict()   # state -> [world, plan, searching]
 
-    def fingerprint(self) -> str:
-        """Name, wording version and settings."""
-        return json.dumps({"name": self.name, "version": self.version, "style": self.style, "unseen": self.unseen}, sort_keys=True)
+    def settings(self) -> dict[str, Any]:
+        """The phrasing and the rule for unseen targets."""
+        return {"style": self.style, "unseen": self.unseen}
 
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
@@ -771,10 +768,6 @@ class BabyAIHindsightReflector(Reflector):
             recommended_action=recommended,
             optimal_actions=self.optimal_actions(row["env_state"]),
         )
-
-    def reflect_views(self, views: list[HindsightView], sample: int = 0) -> list[Reflection]:
-        """:meth:`reflect_row` of every view's step (the expert needs only step t)."""
-        return [self.reflect_row(view.row) for view in views]
 
     def __repr__(self) -> str:
         return f"BabyAIHindsightReflector(style={self.style!r}, unseen={self.unseen!r})"

@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING, Any, Sequence
 if TYPE_CHECKING:
     from .cache import ReflectionCache
 
-__all__ = ["Reflection", "HindsightView", "Reflector", "hindsight_views", "action_of", "stable_json", "make_cache_key"]
+__all__ = ["Reflection", "HindsightView", "Reflector", "ScriptedReflector", "hindsight_views", "action_of", "stable_json",
+           "make_cache_key"]
 
 
 @dataclass
@@ -338,3 +339,51 @@ class Reflector:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"
+
+
+class ScriptedReflector(Reflector):
+    """A reflector written as code that reads the true state (``env_state``): the scripted experts.
+
+    Each step's reflection depends on that step's row alone, so :meth:`reflect_views` is
+    :meth:`reflect_row` over the views. Subclasses implement :meth:`reflect_row` and
+    :meth:`feedback_for` (the feedback that recommends a given action, right or wrong: how
+    :class:`~ricol_trl.reflectors.NoisyReflector` writes wrong feedback that reads like the right
+    one) and describe what changes their answers in :meth:`settings`; the fingerprint is the
+    name, the wording :attr:`version` and those settings.
+    """
+
+    deterministic = True
+    #: Bumped whenever the expert or its wording changes (part of the cache key).
+    version = 1
+
+    def settings(self) -> dict[str, Any]:
+        """What, besides the name and version, changes the answers (default: nothing)."""
+        return {}
+
+    def fingerprint(self) -> str:
+        """Name, wording version and settings."""
+        return json.dumps({"name": self.name, "version": self.version, **self.settings()}, sort_keys=True, default=str)
+
+    def step_input(self, view: HindsightView) -> str:
+        """What the expert reads: the state at step t and the action taken there."""
+        return json.dumps([view.row.get("env_state", ""), action_of(view.row)])
+
+    @staticmethod
+    def state_of(row: dict[str, Any]) -> dict[str, Any] | None:
+        """The row's decoded ``env_state`` (``None`` when it has none)."""
+        text = row.get("env_state") or ""
+        if not text:
+            return None
+        return json.loads(text) if isinstance(text, str) else dict(text)
+
+    def reflect_row(self, row: dict[str, Any]) -> Reflection:
+        """The reflection for one row (its step)."""
+        raise NotImplementedError
+
+    def feedback_for(self, row: dict[str, Any], recommended_action: str) -> str:
+        """The feedback text for the row's state recommending ``recommended_action``."""
+        raise NotImplementedError
+
+    def reflect_views(self, views: list[HindsightView], sample: int = 0) -> list[Reflection]:
+        """:meth:`reflect_row` of every view's step (the expert needs only step t)."""
+        return [self.reflect_row(view.row) for view in views]

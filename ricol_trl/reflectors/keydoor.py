@@ -6,7 +6,7 @@ import json
 import re
 from typing import Any
 
-from .base import HindsightView, Reflection, Reflector, action_of
+from .base import HindsightView, Reflection, ScriptedReflector, action_of
 from .babyai import STYLES
 
 __all__ = ["KeyDoorHindsightReflector"]
@@ -18,7 +18,7 @@ def _steps(n: int) -> str:
     return f"{n} step" if n == 1 else f"{n} steps"
 
 
-class KeyDoorHindsightReflector(Reflector):
+class KeyDoorHindsightReflector(ScriptedReflector):
     """The key-door expert: go left until you hold the key, then right to the door.
 
     It reads each row's ``env_state`` (``{"pos", "has_key", "t"}``) and action set (``"pick up"``
@@ -56,8 +56,6 @@ class KeyDoorHindsightReflector(Reflector):
     """
 
     name = "keydoor-hindsight"
-    deterministic = True
-    version = 1
 
     def __init__(self, length: int | None = None, style: str = "brief"):
         if style not in STYLES:
@@ -65,9 +63,9 @@ class KeyDoorHindsightReflector(Reflector):
         self.length = None if length is None else int(length)
         self.style = style
 
-    def fingerprint(self) -> str:
-        """Name, wording version and settings."""
-        return json.dumps({"name": self.name, "version": self.version, "length": self.length, "style": self.style}, sort_keys=True)
+    def settings(self) -> dict[str, Any]:
+        """The corridor length (when fixed) and the phrasing."""
+        return {"length": self.length, "style": self.style}
 
     def step_input(self, view: HindsightView) -> str:
         """What the expert reads: the state at step t and the action taken there."""
@@ -82,13 +80,10 @@ class KeyDoorHindsightReflector(Reflector):
         match = _CELLS.search(str(row.get("observation", "")))
         return int(match.group(1)) if match else None
 
-    @staticmethod
-    def _state(row: dict[str, Any]) -> dict[str, Any] | None:
-        text = row.get("env_state") or ""
-        if not text:
-            return None
-        state = json.loads(text) if isinstance(text, str) else dict(text)
-        return state if "pos" in state and "has_key" in state else None
+    @classmethod
+    def _state(cls, row: dict[str, Any]) -> dict[str, Any] | None:
+        state = cls.state_of(row)
+        return state if state is not None and "pos" in state and "has_key" in state else None
 
     def recommend(self, row: dict[str, Any]) -> str | None:
         """The optimal action at the row's state (``None`` without a state)."""
@@ -183,10 +178,6 @@ class KeyDoorHindsightReflector(Reflector):
             return Reflection(feedback=None, raw=json.dumps({"error": "no env_state"}))
         raw = json.dumps({"optimal_actions": [recommended], "state": self._state(row)})
         return Reflection(self.feedback_for(row, recommended), raw=raw, recommended_action=recommended, optimal_actions=[recommended])
-
-    def reflect_views(self, views: list[HindsightView], sample: int = 0) -> list[Reflection]:
-        """:meth:`reflect_row` of every view's step (the expert needs only step t)."""
-        return [self.reflect_row(view.row) for view in views]
 
     def __repr__(self) -> str:
         return f"KeyDoorHindsightReflector(length={self.length}, style={self.style!r})"
