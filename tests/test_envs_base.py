@@ -1,8 +1,12 @@
+import random
+
 import gymnasium
 import pytest
 
 from ricol_trl.envs import (
     GymnasiumTextEnv,
+    TextEnvCheckError,
+    check_text_env,
     is_text_env,
     list_envs,
     make_env,
@@ -111,3 +115,57 @@ def test_gymnasium_view_of_a_text_env():
     observation, reward, terminated, truncated, info = env.step(0)  # index into the action set
     assert info["action_played"] == "go left"
     assert env.action_space.n == 2
+
+
+# ------------------------------------------------------------------------------ check_text_env
+@pytest.mark.parametrize("env_id", list_envs())
+def test_every_registered_environment_passes_check_text_env(env_id):
+    env = make_env(env_id)
+    # BabaIsAI restarts a level's step count when the YOU rule breaks (BALROG's rule), which random
+    # play in the make_you levels does: an episode can then outlast one level's 100 steps
+    cap = 1000 if "make_you" in env_id else None
+    try:
+        check_text_env(env, seeds=(0, 1), max_episode_steps=cap)
+    finally:
+        env.close()
+
+
+class _Sloppy:
+    """A text environment that forgets rules the rollout relies on, one at a time."""
+
+    actions = ["go left", "go right"]
+    mission = "reach the end"
+    instruction = "Your goal: reach the end. Actions: go left, go right."
+
+    def __init__(self, forget: str):
+        self.forget, self.t, self.started = forget, 0, False
+
+    def reset(self, seed=None):
+        self.t, self.started = 0, True
+        observation = f"start {random.random()}" if self.forget == "determinism" else "start"
+        return observation, {"state": {"t": 0}}
+
+    def step(self, action):
+        if not self.started and self.forget != "order":
+            raise RuntimeError("call reset() before step()")
+        if self.t >= 3 and self.forget != "after_end":
+            raise RuntimeError("the episode is over")
+        valid = action in self.actions
+        self.t += 1
+        text = "moved" if valid or self.forget == "notice" else f"'{action}' is not a valid action"
+        return text, 0.0, False, self.t >= 3, {"valid_action": valid, "action_played": action if valid else "go left"}
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("forget, message", [
+    ("order", "step before reset must raise"),
+    ("determinism", "reset must be deterministic"),
+    ("notice", "must say the answer was not a valid action"),
+    ("after_end", "step after the episode ended must raise"),
+])
+def test_check_text_env_names_the_broken_rule(forget, message):
+    check_text_env(_Sloppy("none"))
+    with pytest.raises(TextEnvCheckError, match=message):
+        check_text_env(_Sloppy(forget))

@@ -44,7 +44,7 @@ def test_every_code_block_of_extending_md_runs(page_namespace, tmp_path):
             raise AssertionError(f"docs/extending.md, block {index + 1} failed: {type(error).__name__}: {error}") from error
     ns = page_namespace
     # the environment: registered, checked, rolled out with its true state recorded
-    assert ns["check_env"](ns["make_env"]("numberline", length=4))
+    ns["check_text_env"](ns["make_env"]("numberline", length=4))   # raises naming a broken rule
     assert len(set(ns["trajectories"]["episode_id"])) == 4 and all(ns["trajectories"]["env_state"])
     # the reflector: feedback and optimal actions on every step, and a cache that answers them all again
     reflected = ns["reflected"]

@@ -12,6 +12,7 @@ import difflib
 import importlib
 from typing import Any, Callable
 
+from .checker import TextEnvCheckError, check_text_env
 from .base import (
     GymnasiumTextEnv,
     TextEnv,
@@ -33,6 +34,8 @@ __all__ = [
     "make_env",
     "register_env",
     "list_envs",
+    "check_text_env",
+    "TextEnvCheckError",
 ]
 
 # family prefix -> module (relative to this package) that provides ENV_IDS and make(name, **kw)
