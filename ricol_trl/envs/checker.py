@@ -55,6 +55,15 @@ def _step_result(result: Any, where: str) -> tuple[str, float, bool, bool, dict]
     return observation, float(reward), terminated, truncated, info
 
 
+def _must_refuse_a_step(env: Any, actions: list[str], message: str) -> None:
+    """A step outside an episode (before ``reset``, after its end) must raise ``RuntimeError``."""
+    try:
+        env.step(actions[0] if actions else "look")
+    except RuntimeError:
+        return
+    raise TextEnvCheckError(message)
+
+
 def check_text_env(env: Any, seeds: Iterable[int] = (0, 1), max_episode_steps: int | None = None) -> None:
     """Check ``env`` against the text-environment protocol; raise :class:`TextEnvCheckError` naming
     the first rule it breaks (see the module docstring). Plays one random episode per seed (its
@@ -68,12 +77,7 @@ def check_text_env(env: Any, seeds: Iterable[int] = (0, 1), max_episode_steps: i
             validate_action_set(actions)
         except ValueError as error:
             raise TextEnvCheckError(f"{name}: {error}") from None
-    try:
-        env.step(actions[0] if actions else "")
-    except RuntimeError:
-        pass
-    else:
-        raise TextEnvCheckError(f"{name}: step before reset must raise RuntimeError")
+    _must_refuse_a_step(env, actions, f"{name}: step before reset must raise RuntimeError")
     cap = max_episode_steps if max_episode_steps is not None else getattr(env, "max_steps", None)
     for seed in seeds:
         where = f"{name} (seed {seed})"
@@ -99,9 +103,4 @@ def check_text_env(env: Any, seeds: Iterable[int] = (0, 1), max_episode_steps: i
                 _require(info.get("valid_action", True) is True, f"{where}: a listed action must be valid")
             if cap is not None:
                 _require(done or steps < cap, f"{where}: the episode must end by its step cap ({cap})")
-        try:
-            env.step(actions[0] if actions else "look")
-        except RuntimeError:
-            pass
-        else:
-            raise TextEnvCheckError(f"{where}: step after the episode ended must raise RuntimeError")
+        _must_refuse_a_step(env, actions, f"{where}: step after the episode ended must raise RuntimeError")
