@@ -967,3 +967,17 @@ def test_reflection_cache_memory_is_bounded_and_keeps_the_newest(tmp_path):
     assert len(cache) == 3 and "k0" not in cache and cache.get("k4").feedback == "step 4"
     reloaded = ReflectionCache(tmp_path / "cache.jsonl", max_entries=2)   # the file kept all five
     assert sorted(reloaded._data) == ["k3", "k4"] and len(ReflectionCache(tmp_path / "cache.jsonl")) == 5
+
+
+def test_a_full_disk_is_recognised_whichever_library_reports_it(tmp_path):
+    import errno as errno_codes
+
+    from ricol_trl.trainer.storage import disk_failure
+
+    class SafetensorError(Exception):   # safetensors' own type, raised from Rust with the OS message
+        pass
+
+    assert disk_failure(OSError(errno_codes.ENOSPC, "No space left on device"), tmp_path) == "No space left on device"
+    assert disk_failure(SafetensorError("No space left on device (os error 28)"), tmp_path) == "No space left on device"
+    assert disk_failure(OSError(errno_codes.EROFS, "Read-only file system"), tmp_path) == "Read-only file system"
+    assert disk_failure(ValueError("a bug"), tmp_path) is None and disk_failure(RuntimeError("CUDA error"), tmp_path) is None

@@ -1043,7 +1043,7 @@ class RICOLTrainer(Trainer):
             if limit is not None and self.args.should_save:
                 rotate_checkpoints(output_dir=str(run_dir), save_total_limit=limit,
                                    best_model_checkpoint=self.state.best_model_checkpoint, use_mtime=True)
-        except (OSError, RuntimeError) as error:
+        except Exception as error:  # noqa: BLE001 -- re-raised unless it is a full or read-only disk
             problem = storage.disk_failure(error, folder)
             if problem is None:
                 raise

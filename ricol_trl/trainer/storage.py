@@ -79,7 +79,7 @@ def save_iteration(final: Path, data: datasets.Dataset, record: dict, teacher: l
             durable_replace(temporary, final)
         else:
             os.replace(temporary, final)
-    except (OSError, RuntimeError) as error:
+    except Exception as error:  # noqa: BLE001 -- re-raised unless it is a full or read-only disk
         shutil.rmtree(temporary, ignore_errors=True)   # free what the failed save took
         problem = disk_failure(error, final.parent)
         if problem is None:
@@ -218,9 +218,13 @@ def free_space_problem(output_dir: str, iteration: int, previous: Path | None, c
 def disk_failure(error: BaseException, folder: Path) -> str | None:
     """What went wrong when ``error`` is a failed write to ``folder`` (full disk, read-only
     folder, no permission), or ``None`` for any other error. torch's checkpoint writer reports a
-    full disk as a ``RuntimeError`` of its own ("unexpected pos ..."), not as ``OSError``."""
+    full disk as a ``RuntimeError`` of its own ("unexpected pos ..."), safetensors as a
+    ``SafetensorError`` ("No space left on device (os error 28)"), not as ``OSError``."""
     if isinstance(error, OSError) and error.errno in _DISK_ERRORS:
         return error.strerror or str(error)
+    if "No space left on device" in str(error) or "os error 28" in str(error):
+        # safetensors (Rust) reports ENOSPC as its own exception type, with the OS message
+        return "No space left on device"
     if isinstance(error, RuntimeError) and any(m in str(error) for m in ("inline_container", "PytorchStreamWriter", "unexpected pos")):
         try:
             free = shutil.disk_usage(folder if folder.exists() else folder.parent).free
