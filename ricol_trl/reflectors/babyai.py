@@ -41,25 +41,28 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
+
+from ..envs.babyai import ACTIONS
 from .base import HindsightView, Reflection, ScriptedReflector, action_of
 
 __all__ = ["BabyAIPlan", "plan_babyai", "in_view", "BabyAIHindsightReflector", "BABYAI_ACTIONS"]
 
-#: BabyAI-Text's action set, in minigrid's index order.
-BABYAI_ACTIONS = ("turn left", "turn right", "go forward", "pick up", "drop", "toggle")
+#: BabyAI-Text's action set, in minigrid's index order (:data:`ricol_trl.envs.babyai.ACTIONS`).
+BABYAI_ACTIONS = tuple(ACTIONS)
 _LEFT, _RIGHT, _FORWARD, _PICKUP, _DROP, _TOGGLE = range(6)
 
-# minigrid's index tables (minigrid.core.constants), fixed by the encoding.
-_OBJECTS = ["unseen", "empty", "wall", "floor", "door", "key", "ball", "box", "goal", "lava", "agent"]
-_COLORS = ["red", "green", "blue", "purple", "yellow", "grey"]
-_OBJ = {name: i for i, name in enumerate(_OBJECTS)}
-_COL = {name: i for i, name in enumerate(_COLORS)}
+# minigrid's own index tables: the planner reads states in minigrid's encoding
+_OBJECTS = list(OBJECT_TO_IDX)
+_COLORS = list(COLOR_TO_IDX)
+_OBJ = dict(OBJECT_TO_IDX)
+_COL = dict(COLOR_TO_IDX)
 _EMPTY, _WALL, _FLOOR, _DOOR, _KEY, _BALL, _BOX, _GOAL = (_OBJ[n] for n in ("empty", "wall", "floor", "door", "key", "ball", "box", "goal"))
-_OPEN, _CLOSED, _LOCKED = 0, 1, 2
+_OPEN, _CLOSED, _LOCKED = (STATE_TO_IDX[n] for n in ("open", "closed", "locked"))
 _EMPTY_CELL = (_EMPTY, 0, 0)
 _CARRIABLE = (_KEY, _BALL, _BOX)
-_DX = (1, 0, -1, 0)  # directions: 0 east, 1 south, 2 west, 3 north
-_DY = (0, 1, 0, -1)
+_DX = tuple(int(v[0]) for v in DIR_TO_VEC)  # directions: 0 east, 1 south, 2 west, 3 north
+_DY = tuple(int(v[1]) for v in DIR_TO_VEC)
 
 #: The phrasings of :class:`BabyAIHindsightReflector` (see its ``style`` argument).
 STYLES = ("brief", "action", "recommend")
