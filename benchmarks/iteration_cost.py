@@ -5,9 +5,12 @@ Each method runs one real iteration of :class:`ricol_trl.RICOLTrainer` with the 
 ``--max-steps`` steps, ``history_window=0``, one epoch over every row in micro-batches of 8), from
 the same fresh adapter and the same seeds, so both collect the same rows:
 
-* ``ricol``: rollout, the scripted hindsight reflector (``unseen="search"``), in-context scoring
-  by the base model as critic (``icl_scorer="reference"``: pi and pi' with the adapter off),
-  pi* = pi exp(A / beta), one epoch of the target loss over the K actions of each state;
+* ``ricol_reference`` (the main job's): rollout, the scripted hindsight reflector
+  (``unseen="search"``), in-context scoring by the base model as critic (``icl_scorer="reference"``:
+  pi and pi' with the adapter off, two passes), pi* = pi exp(A / beta), one epoch of the target
+  loss over the K actions of each state;
+* ``ricol`` (the paper's critic, ``icl_scorer="policy"``): the same, but pi is the rollout's own
+  record and only pi' (with feedback) is scored: one pass;
 * ``rwr``: rollout, exp(return / beta) weights, one epoch of the token-level AWR loss on the
   taken action's tokens.
 
@@ -16,10 +19,10 @@ machine load, and each phase is read from the iteration's own timings (``time/ro
 ``time/reflect``, ``time/score``, ``time/train``). **F** is one fp32 scoring forward per state of
 the same rows (``ActionScorer.score`` with a warm prefix cache), measured in the same process
 after each round. Reported: seconds per state of each phase and of the iteration, the iteration
-in units of F, and the ratio RICOL / RWR (per round and the median). Writes
+in units of F, and the ratio of each RICOL variant to RWR (per round and the median). Writes
 ``docs/benchmarks/iteration_cost.json``.
 
-    python benchmarks/iteration_cost.py                   # ~15 minutes on 2 cores
+    python benchmarks/iteration_cost.py                   # ~20 minutes on 2 cores
     python benchmarks/iteration_cost.py --model tiny --episodes 2 --max-steps 4 --repeats 1 --output /tmp/cost.json
 """
 
@@ -37,6 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = ("time/rollout", "time/reflect", "time/score", "time/train")
+METHODS = ("ricol_reference", "ricol", "rwr")
 
 
 def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
@@ -51,7 +55,7 @@ def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
 
     torch.manual_seed(0)
     model, tokenizer = make_tiny_model(seed=0) if args.model == "tiny" else load_model(None)
-    ricol = method == "ricol"
+    ricol = method.startswith("ricol")
     out = workdir / method
     shutil.rmtree(out, ignore_errors=True)
     config = RICOLConfig(
@@ -60,7 +64,7 @@ def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
         learning_rate=1e-3, alpha=1.0, beta=1.0, seed=0, rollout_seed=0, eval_episodes=0, report_to="none",
         use_cpu=True, disable_tqdm=True, learning_curve=False, scoring_precision="fp32",
         advantage_estimator="ricl" if ricol else "rwr", loss_type="target" if ricol else "token_awr",
-        icl_scorer="reference" if ricol else "policy",
+        icl_scorer="reference" if method == "ricol_reference" else "policy",
     )
     trainer = RICOLTrainer(model, args=config, env="babyai/goto",
                            reflector=BabyAIHindsightReflector(style="action", unseen="search") if ricol else None,
@@ -82,23 +86,27 @@ def scoring_forward(trainer, rows) -> float:
     return (time.perf_counter() - started) / len(rows)
 
 
-def main() -> None:
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="default", choices=("default", "tiny"))
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--max-steps", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--output", default=str(ROOT / "docs" / "benchmarks" / "iteration_cost.json"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
     workdir = Path(tempfile.mkdtemp(prefix="iteration-cost-"))
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if "rwr" not in methods or any(m not in METHODS for m in methods):
+        raise SystemExit(f"--methods: some of {METHODS}, with rwr (the reference of the ratios)")
     rounds = []
     try:
         for repeat in range(args.repeats):
-            order = ("ricol", "rwr") if repeat % 2 == 0 else ("rwr", "ricol")
+            order = methods if repeat % 2 == 0 else methods[::-1]
             round_ = {}
             for method in order:
                 timings, (trainer, rows) = one_iteration(method, args, workdir)
@@ -106,8 +114,7 @@ def main() -> None:
                 if method == "rwr":   # F on the rows just collected, with the adapter as trained
                     round_["F"] = scoring_forward(trainer, rows)
                 del trainer
-            same = round_["ricol"]["rows"] == round_["rwr"]["rows"]
-            round_["same_rows"] = same
+            round_["same_rows"] = len({round_[m]["rows"] for m in methods}) == 1
             rounds.append(round_)
             print(json.dumps(round_), flush=True)
     finally:
@@ -120,14 +127,17 @@ def main() -> None:
 
     F = statistics.median(r["F"] for r in rounds)
     summary = {"F_seconds": F}
-    for method in ("ricol", "rwr"):
+    for method in methods:
         summary[method] = {phase.split("/")[1]: round(per_state(method, phase), 4) for phase in PHASES}
         summary[method]["iteration"] = round(per_state(method), 4)
         summary[method]["iteration_in_F"] = round(per_state(method) / F, 2)
         summary[method]["update_in_F"] = round(per_state(method, "time/train") / F, 2)
-    ratios = [sum(r["ricol"][p] for p in PHASES) / r["ricol"]["rows"] / (sum(r["rwr"][p] for p in PHASES) / r["rwr"]["rows"])
-              for r in rounds]
-    summary["ratio_ricol_over_rwr"] = {"per_round": [round(x, 2) for x in ratios], "median": round(statistics.median(ratios), 2)}
+    per_state_of = lambda r, m: sum(r[m][p] for p in PHASES) / r[m]["rows"]  # noqa: E731
+    for method in methods:
+        if method != "rwr":
+            ratios = [per_state_of(r, method) / per_state_of(r, "rwr") for r in rounds]
+            summary[f"ratio_{method}_over_rwr"] = {"per_round": [round(x, 2) for x in ratios],
+                                                   "median": round(statistics.median(ratios), 2)}
     out = {"command": "python benchmarks/iteration_cost.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "output"),
         "machine": platform.processor() or platform.machine(), "threads": args.threads, "rounds": rounds,
@@ -135,12 +145,14 @@ def main() -> None:
     Path(args.output).write_text(json.dumps(out, indent=2) + "\n")
     print("| method | rollout | reflect | score | update | iteration (s/state) | iteration (F) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
-    for method in ("ricol", "rwr"):
+    for method in methods:
         s = summary[method]
         print(f"| {method} | {s['rollout']:.3f} | {s['reflect']:.3f} | {s['score']:.3f} | {s['train']:.3f} | "
               f"{s['iteration']:.3f} | {s['iteration_in_F']:.1f} |")
-    print(f"F = {F:.3f} s per state; RICOL / RWR = {summary['ratio_ricol_over_rwr']['median']:.2f} "
-          f"(rounds: {summary['ratio_ricol_over_rwr']['per_round']})")
+    print(f"F = {F:.3f} s per state; " + "; ".join(
+        f"{m} / rwr = {summary[f'ratio_{m}_over_rwr']['median']:.2f} (rounds {summary[f'ratio_{m}_over_rwr']['per_round']})"
+        for m in methods if m != "rwr"))
+    return out
 
 
 if __name__ == "__main__":

@@ -57,6 +57,13 @@ def test_goto_learning_trains_on_another_environment(tmp_path):
     assert run["settings"]["env"] == "keydoor" and bench.step_cap(bench.parse_args(["--env", "keydoor"])) == 21
     rows = __import__("datasets").load_from_disk(str(tmp_path / "work/expert-seed0/trajectories/iteration-0000/rows"))
     assert set(rows["env_id"]) == {"keydoor"} and all(a in ("go left", "go right") for a in rows["action_played"])
+    # the corridor's optimal policy is known exactly: its mean return on the evaluation seeds, and
+    # when (if ever) every seed's greedy policy reached it
+    optimal = summary["optimal_mean_return"]
+    assert 0 < optimal < 1 and "episodes_to_optimal" in summary["methods"]["expert"]
+    curve = summary["methods"]["expert"]["curve"]
+    reached = summary["methods"]["expert"]["episodes_to_optimal"]
+    assert (reached is not None) == any(abs(r - optimal) < 1e-4 for c in curve[1:] for r in c["per_seed_return"])
 
 
 def test_goto_learning_compares_gigpo_and_self_distillation_under_the_same_budget(tmp_path):
@@ -87,3 +94,16 @@ def test_goto_learning_runs_the_grpo_baseline_with_its_evaluation(tmp_path):
     run = summary["runs"][0]
     assert run["method"] == "grpo" and [p["iterations"] for p in run["points"]] == [1]
     assert run["points"][0]["episodes"] == 2 and run["points"][0]["env_steps"] > 0
+
+
+@pytest.mark.slow
+def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp_path):
+    out = tmp_path / "cost.json"
+    result = load_benchmark("iteration_cost").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
+                                                    "--repeats", "1", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    (round_,) = result["rounds"]
+    assert round_["same_rows"] and round_["F"] > 0   # one rollout seed and a fresh adapter: the same episodes
+    assert round_["ricol_reference"]["time/reflect"] > 0 and round_["rwr"]["time/reflect"] < round_["ricol"]["time/reflect"]
+    for method in ("ricol_reference", "ricol"):
+        assert result["summary"][f"ratio_{method}_over_rwr"]["median"] > 0
