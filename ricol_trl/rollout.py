@@ -25,7 +25,7 @@ from typing import Any, Callable, Sequence
 import datasets
 import torch
 
-from .envs import make_env, parse_action, validate_action_set
+from .envs import TimeLimit, make_env, parse_action, validate_action_set
 from .prompts import build_messages
 from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
@@ -206,8 +206,10 @@ class _Episodes:
     """The bookkeeping of one :func:`run_rollouts` call: which episode each environment slot
     plays, its rows so far, and the episodes finished, dropped and still to start."""
 
-    def __init__(self, specs, env_kwargs, num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar):
+    def __init__(self, specs, env_kwargs, num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar,
+                 max_episode_steps=None):
         self.specs, self.env_kwargs, self.gamma = specs, env_kwargs, gamma
+        self.max_episode_steps = max_episode_steps
         self.num_episodes, self.seed, self.seeds = num_episodes, seed, seeds
         self.max_env_failures, self.on_episode_end, self.bar = max_env_failures, on_episode_end, bar
         # one environment object per (slot, spec kind); reusing them across episodes avoids rebuilding
@@ -252,7 +254,8 @@ class _Episodes:
             else:
                 episode_seed = self.extra_seeds[episode - self.num_episodes]
             if key not in self.pool:   # a bad id or factory is a configuration error: it raises
-                self.pool[key] = _make(self.specs[kind], self.env_kwargs)
+                env = _make(self.specs[kind], self.env_kwargs)
+                self.pool[key] = TimeLimit(env, self.max_episode_steps) if self.max_episode_steps is not None else env
             env = self.pool[key]
             try:
                 observation, info = env.reset(seed=episode_seed)
@@ -359,7 +362,8 @@ def run_rollouts(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_episodes, desc="episodes", unit="ep")
-    book = _Episodes(specs, dict(env_kwargs or {}), num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar)
+    book = _Episodes(specs, dict(env_kwargs or {}), num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar,
+                     max_episode_steps)
     total_steps = fallbacks = 0
     try:
         for i in range(min(num_envs, num_episodes)):
@@ -404,8 +408,6 @@ def run_rollouts(
                     book.slots[i] = book.start(i)
                     continue
                 step = len(slot.rows)
-                if max_episode_steps is not None and step + 1 >= max_episode_steps and not terminated:
-                    truncated = True
                 played = info.get("action_played", text)
                 slot.rows.append(
                     {

@@ -318,7 +318,7 @@ def generate_level_text(name: str, seed: int) -> str:
 
 def test_make_env_and_protocol():
     env = make_env("babaisai/make_win")
-    assert isinstance(env, TextEnv) and is_text_env(env)
+    assert isinstance(env.unwrapped, TextEnv) and is_text_env(env)
     assert env.env_id == "babaisai/make_win" and env.actions == ["idle", "up", "right", "down", "left"]
     assert len(env.action_descriptions) == 5 and all("\n" not in d for d in env.action_descriptions)
     assert env.mission and env.instruction.endswith(f"Your goal: {env.mission}.")

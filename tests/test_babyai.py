@@ -326,7 +326,7 @@ def _greedy_face(level, goal):
 
 
 def test_truncation_at_max_steps_gives_zero_reward():
-    env = make("goto")
+    env = make_env("babyai/goto")   # OrderEnforcing: a step after the end raises
     env.reset(seed=2)
     for step in range(1, 65):
         text, reward, terminated, truncated, info = env.step("turn left")
@@ -435,7 +435,7 @@ def test_instruction_generic_prefix_and_mission_last():
 
 def test_registry_and_unknown_ids(monkeypatch):
     env = make_env("babyai/goto")
-    assert isinstance(env, BabyAITextEnv) and env.env_id == "babyai/goto"
+    assert isinstance(env.unwrapped, BabyAITextEnv) and env.env_id == "babyai/goto"
     assert make_env("babyai/putnext", num_dists=2).env_id == "babyai/putnext"
     monkeypatch.setattr(envs, "_FAMILIES", {"babyai": ".babyai"})  # other families may be absent
     with pytest.raises(ValueError, match="babyai/goto"):

@@ -169,3 +169,32 @@ def test_check_text_env_names_the_broken_rule(forget, message):
     check_text_env(_Sloppy("none"))
     with pytest.raises(TextEnvCheckError, match=message):
         check_text_env(_Sloppy(forget))
+
+
+# ------------------------------------------------------------------------------------- wrappers
+def test_order_enforcing_and_time_limit_wrap_any_text_env():
+    from ricol_trl.envs import OrderEnforcing, TimeLimit
+    from ricol_trl.envs.keydoor import KeyDoorEnv
+
+    raw = KeyDoorEnv(max_steps=6)
+    env = OrderEnforcing(raw)
+    assert env.unwrapped is raw and env.actions == raw.actions and env.max_steps == 6 and env.env_id == "keydoor"
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step("go left")
+    env.reset(seed=0)
+    for _ in range(6):
+        *_, terminated, truncated, _ = env.step("go right")
+    assert truncated and not terminated
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.step("go right")
+    env.reset(seed=0)            # a new episode may step again
+    env.step("go left")
+    # TimeLimit: truncated after its cap, on top of the environment's own
+    limited = TimeLimit(OrderEnforcing(KeyDoorEnv(max_steps=50)), max_episode_steps=3)
+    limited.reset(seed=0)
+    flags = [limited.step("go right")[3] for _ in range(3)]
+    assert flags == [False, False, True] and limited.unwrapped.t == 3
+    limited.reset(seed=1)        # and counts again from the next reset
+    assert [limited.step("go right")[3] for _ in range(3)] == [False, False, True]
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        TimeLimit(KeyDoorEnv(), 0)

@@ -37,7 +37,7 @@ def play(env, actions):
 
 def test_make_env_and_protocol():
     env = make_env("keydoor")
-    assert isinstance(env, KeyDoorEnv) and is_text_env(env)
+    assert isinstance(env.unwrapped, KeyDoorEnv) and is_text_env(env)
     assert ENV_IDS == [""]
     assert env.env_id == "keydoor"
     assert env.actions == ["go left", "go right"]
@@ -97,7 +97,7 @@ def test_reset_observation_and_info():
 
 
 def test_key_pickup_and_door_opens_with_key():
-    env = KeyDoorEnv()
+    env = make_env("keydoor")   # OrderEnforcing: a step after the end raises
     env.reset()
     results = play(env, ["go left"] * 3)
     observation, reward, terminated, truncated, info = results[-1]
@@ -143,7 +143,7 @@ def test_shortest_solution_reward_and_constant_reward():
 
 
 def test_truncation_and_success_on_the_last_step():
-    env = KeyDoorEnv(max_steps=5)
+    env = make_env("keydoor", max_steps=5)
     env.reset()
     results = play(env, ["go right"] * 5)
     assert [r[3] for r in results] == [False] * 4 + [True]
@@ -159,8 +159,8 @@ def test_truncation_and_success_on_the_last_step():
 
 
 def test_step_before_reset_raises():
-    with pytest.raises(RuntimeError):
-        KeyDoorEnv().step("go left")
+    with pytest.raises(RuntimeError, match="call reset"):
+        make_env("keydoor").step("go left")
 
 
 def test_invalid_action_plays_fallback_with_notice():

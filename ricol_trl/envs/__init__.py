@@ -13,6 +13,7 @@ import importlib
 from typing import Any, Callable
 
 from .checker import TextEnvCheckError, check_text_env
+from .wrappers import OrderEnforcing, TextEnvWrapper, TimeLimit
 from .base import (
     GymnasiumTextEnv,
     TextEnv,
@@ -36,6 +37,9 @@ __all__ = [
     "list_envs",
     "check_text_env",
     "TextEnvCheckError",
+    "TextEnvWrapper",
+    "OrderEnforcing",
+    "TimeLimit",
 ]
 
 # family prefix -> module (relative to this package) that provides ENV_IDS and make(name, **kw)
@@ -68,17 +72,19 @@ def list_envs() -> list[str]:
 
 
 def make_env(env_id: str, **kwargs: Any):
-    """Build the text environment named ``env_id`` (see :func:`list_envs`).
+    """Build the text environment named ``env_id`` (see :func:`list_envs`), wrapped in
+    :class:`~ricol_trl.envs.wrappers.OrderEnforcing` (``step`` outside an episode raises;
+    ``env.unwrapped`` is the environment itself).
 
     Raises ``ValueError`` naming the closest known ids when ``env_id`` is unknown.
     """
     if env_id in _CUSTOM:
-        return _CUSTOM[env_id](**kwargs)
+        return OrderEnforcing(_CUSTOM[env_id](**kwargs))
     family, _, name = env_id.partition("/")
     if family in _FAMILIES:
         module = _family_module(family)
         if name in module.ENV_IDS:
-            return module.make(name, **kwargs)
+            return OrderEnforcing(module.make(name, **kwargs))
     known = list_envs()
     close = difflib.get_close_matches(env_id, known, n=5, cutoff=0.5)
     hint = f" Did you mean: {', '.join(close)}?" if close else f" Known ids: {', '.join(known[:12])}, ..."

@@ -478,8 +478,6 @@ class BabyAITextEnv(TextEnv):
         self.action_descriptions = list(ACTION_DESCRIPTIONS)
         self.max_steps = int(self._level.max_steps)
         self.mission = ""
-        self._started = False
-        self._over = False
         self._success = False
 
     @property
@@ -534,20 +532,15 @@ class BabyAITextEnv(TextEnv):
         with contextlib.redirect_stdout(_SILENT()):  # minigrid prints rejected samples
             obs, _ = self._level.reset(seed=seed)
         self.mission = self._level.mission
-        self._started, self._over, self._success = True, False, False
+        self._success = False
         return self._text(obs), self._info(None, True)
 
     def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
         """Play ``action`` (text); unparseable text plays ``go forward`` and says so."""
-        if not self._started:
-            raise RuntimeError("call reset() before step()")
-        if self._over:
-            raise RuntimeError("the episode is over; call reset()")
         index, valid = resolve_action(action, self.actions, self.fallback_action)
         with contextlib.redirect_stdout(_SILENT()):
             obs, reward, terminated, truncated, _ = self._level.step(index)
         self._success = bool(terminated and reward > 0)
-        self._over = bool(terminated or truncated)
         text = self._text(obs)
         if not valid:
             text = invalid_action_notice(str(action), self.actions[index]) + "\n" + text

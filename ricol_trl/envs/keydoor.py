@@ -244,8 +244,6 @@ class KeyDoorEnv(TextEnv):
         self.has_key = False
         self.t = 0
         self.success = False
-        self._done = True
-        self._started = False
 
     # -- prompts --------------------------------------------------------------------------------
 
@@ -321,16 +319,10 @@ class KeyDoorEnv(TextEnv):
         self.has_key = False
         self.t = 0
         self.success = False
-        self._done = False
-        self._started = True
         return self.describe(), self._info(None, True)
 
     def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
         """Play ``action`` (text); return observation, reward, terminated, truncated, info."""
-        if not self._started:
-            raise RuntimeError("call reset() before step()")
-        if self._done:
-            raise RuntimeError("the episode is over; call reset() to start a new one")
         index, valid = resolve_action(action, self.actions, self.fallback_action)
         self.pos, self.has_key, success, event = transition(
             self.pos, self.has_key, index, length=self.length, pickup_action=self.pickup_action
@@ -357,7 +349,6 @@ class KeyDoorEnv(TextEnv):
             if self.t >= self.max_steps:
                 truncated = True
                 text += " You are out of steps."
-        self._done = terminated or truncated
         if not valid:
             text = invalid_action_notice(action, self.actions[index]) + "\n" + text
         return text, reward, terminated, truncated, self._info(self.actions[index], valid)

@@ -51,7 +51,6 @@ class BabaIsAIEnv(TextEnv):
         self.game: BabaIsAIGame | None = None
         self._rng: np.random.RandomState | None = None
         self._success = False
-        self._over = False
         self._episode_step = 0
 
     @property
@@ -70,7 +69,6 @@ class BabaIsAIEnv(TextEnv):
             self._rng = np.random.RandomState(seed)
         self.game = self._new_level()
         self._success = False
-        self._over = False
         self._episode_step = 0
         info = self._info(action_played=None, valid=True, won=False)
         return observation_text(self.game), info
@@ -84,10 +82,6 @@ class BabaIsAIEnv(TextEnv):
 
     def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
         """Play ``action`` (text); return observation, reward, terminated, truncated, info."""
-        if self.game is None:
-            raise RuntimeError("call reset() before step()")
-        if self._over:
-            raise RuntimeError("the episode is over; call reset()")
         index = parse_action(action, self.actions)
         valid = index is not None
         if not valid:
@@ -110,7 +104,6 @@ class BabaIsAIEnv(TextEnv):
         truncated = bool(done and not won)
         if self.max_episode_steps is not None and self._episode_step >= self.max_episode_steps and not terminated:
             truncated = True
-        self._over = terminated or truncated
         info = self._info(action_played=played, valid=valid, won=won)
         info.update(extra)
         return text, float(reward), terminated, truncated, info
@@ -139,7 +132,6 @@ class BabaIsAIEnv(TextEnv):
         if self._rng is None:
             self._rng = np.random.RandomState()
         self._success = False
-        self._over = False
         return observation_text(self.game)
 
     @classmethod
