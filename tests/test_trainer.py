@@ -16,7 +16,7 @@ from peft import LoraConfig, PeftModel
 from transformers import TrainerCallback
 
 from ricol_trl import RICOLConfig, RICOLTrainer
-from ricol_trl.advantages import ricl_target, token_awr_weights
+from ricol_trl.advantages import ricl_target
 from ricol_trl.models import make_tiny_model
 from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
 from ricol_trl.ricl import add_advantages
