@@ -65,28 +65,33 @@ def fsync_tree(root: str | os.PathLike, last: str | None = None) -> None:
         fsync_dir(folder)
 
 
-def durable_replace(source: str | os.PathLike, target: str | os.PathLike) -> None:
+def durable_replace(source: str | os.PathLike, target: str | os.PathLike, durable: bool = True) -> None:
     """Rename the finished file or folder ``source`` to ``target`` so that after a power loss
     ``target`` is either absent (or its old version) or complete: ``source`` is synced first,
-    the folders holding ``target`` after."""
+    the folders holding ``target`` after. ``durable=False``: the rename alone (whole or absent
+    after a kill only)."""
     source, target = Path(source), Path(target)
-    if source.is_dir():
-        fsync_tree(source)
-    else:
-        fsync_file(source)
+    if durable:
+        if source.is_dir():
+            fsync_tree(source)
+        else:
+            fsync_file(source)
     os.replace(source, target)
-    fsync_dir(target.parent)
-    fsync_dir(target.parent.parent)   # the holding folder may itself be new (the first save)
+    if durable:
+        fsync_dir(target.parent)
+        fsync_dir(target.parent.parent)   # the holding folder may itself be new (the first save)
 
 
-def write_text_durably(path: str | os.PathLike, text: str) -> None:
-    """Replace the file at ``path`` with ``text`` (UTF-8): the old content or the new, never a
-    mix, across a kill or a power loss."""
+def write_text_durably(path: str | os.PathLike, text: str, durable: bool = True) -> None:
+    """Replace the file at ``path`` with ``text`` (UTF-8) through a temporary file: the old
+    content or the new, never a mix, across a kill or (``durable``) a power loss."""
     path = Path(path)
     temporary = path.with_name(path.name + ".tmp")
     with open(temporary, "w", encoding="utf-8") as handle:
         handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
+        if durable:
+            handle.flush()
+            os.fsync(handle.fileno())
     os.replace(temporary, path)
-    fsync_dir(path.parent)
+    if durable:
+        fsync_dir(path.parent)

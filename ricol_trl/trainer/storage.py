@@ -75,10 +75,7 @@ def save_iteration(final: Path, data: datasets.Dataset, record: dict, teacher: l
             shutil.rmtree(superseded, ignore_errors=True)
             os.replace(final, superseded)
             shutil.rmtree(superseded)
-        if durable:   # whole or absent after a power loss, not only after a kill
-            durable_replace(temporary, final)
-        else:
-            os.replace(temporary, final)
+        durable_replace(temporary, final, durable)   # whole or absent after a kill (and power loss)
     except Exception as error:  # noqa: BLE001 -- re-raised unless it is a full or read-only disk
         shutil.rmtree(temporary, ignore_errors=True)   # free what the failed save took
         problem = disk_failure(error, final.parent)
@@ -102,12 +99,7 @@ def load_iteration(path: Path) -> tuple[datasets.Dataset, dict, list[torch.Tenso
 def rewrite_metrics(path: Path, record: dict, durable: bool) -> None:
     """Replace a saved ``metrics.json`` (old or new content after a kill; ``durable``: after a
     power loss too)."""
-    if durable:
-        write_text_durably(path, json.dumps(record, indent=2))
-    else:
-        temporary = path.with_suffix(".json.tmp")
-        temporary.write_text(json.dumps(record, indent=2))
-        os.replace(temporary, path)
+    write_text_durably(path, json.dumps(record, indent=2), durable)
 
 
 # ------------------------------------------------------------------------------------ checkpoints
@@ -141,12 +133,9 @@ def seal_checkpoint(folder: Path, durable: bool) -> None:
         fsync_tree(folder, last=TRAINER_STATE)
     files = {str(path.relative_to(folder)): path.stat().st_size
              for path in sorted(folder.rglob("*")) if path.is_file() and path.name != CHECKPOINT_MANIFEST}
-    text = json.dumps({"files": files}, indent=1)
+    write_text_durably(folder / CHECKPOINT_MANIFEST, json.dumps({"files": files}, indent=1), durable)
     if durable:
-        write_text_durably(folder / CHECKPOINT_MANIFEST, text)
         fsync_dir(folder.parent)
-    else:
-        (folder / CHECKPOINT_MANIFEST).write_text(text)
 
 
 def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
