@@ -89,6 +89,7 @@ nav:
       - api/index.md
       - ricol_trl.trainer: api/trainer.md
       - ricol_trl.envs: api/envs.md
+      - ricol_trl.experts: api/experts.md
       - ricol_trl.rollout: api/rollout.md
       - ricol_trl.trajectories: api/trajectories.md
       - ricol_trl.prompts: api/prompts.md

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ricol_trl.envs.babaisai import DEFAULT_MAX_NODES, ENV_IDS, BabaIsAIEnv, generate_level, search
+from ricol_trl.envs.babaisai import ENV_IDS, BabaIsAIEnv, generate_level
+from ricol_trl.experts.babaisai import DEFAULT_MAX_NODES, search
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -233,10 +233,10 @@ def optimal_return(args) -> float | None:
     if args.env != "keydoor":
         return None
     from ricol_trl.envs import make_env
-    from ricol_trl.envs.keydoor import optimal_policy
+    from ricol_trl.experts.keydoor import exact_values, optimal_policy
 
     env = make_env(args.env, **_env_kwargs(args))
-    values = env.exact_values(optimal_policy(**env.dynamics_kwargs()))
+    values = exact_values(optimal_policy(**env.dynamics_kwargs()), **env.dynamics_kwargs())
     total = 0.0
     for i in range(args.eval_episodes):
         env.reset(seed=EVAL_SEED + i)

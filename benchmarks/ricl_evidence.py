@@ -50,11 +50,13 @@ import numpy as np
 import torch
 
 from ricol_trl.advantages import ricl_advantages
-from ricol_trl.envs.keydoor import KeyDoorEnv, exact_values, state_distribution, success_reward_at, transition, uniform_policy
+from ricol_trl.envs.keydoor import KeyDoorEnv, success_reward_at, transition
+from ricol_trl.experts.keydoor import exact_values, state_distribution, uniform_policy
 from ricol_trl.models import load_model
 from ricol_trl.prompts import FEEDBACK_POSITIONS, build_messages, with_feedback
 from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
-from ricol_trl.reflectors.babyai import BABYAI_ACTIONS, PREFERENCE
+from ricol_trl.experts.babyai import BABYAI_ACTIONS
+from ricol_trl.reflectors.babyai import PREFERENCE
 from ricol_trl.rollout import RandomPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 

@@ -47,7 +47,6 @@ __all__ = [
     "rwr_weights",
     "gigpo_advantages",
     "GIGPO_MODES",
-    "exact_keydoor_advantages",
 ]
 
 #: Rows of exponentiated log-probabilities must sum to 1 within this tolerance.
@@ -702,28 +701,3 @@ def gigpo_advantages(
     episode_advantages = episode_level[episode]
     advantages = episode_advantages + step_weight * step_level                 # A = A_E + w A_S
     return advantages.to(dtype), episode_advantages.to(dtype), step_level.to(dtype)
-
-
-def exact_keydoor_advantages(values: Any, states: Sequence[Mapping[str, Any]], actions: Sequence[int | str] | None = None) -> torch.Tensor:
-    """Exact advantages ``A^pi(s, a) = Q^pi(s, a) - V^pi(s)`` on the key-door task, from the DP.
-
-    Args:
-        values: :class:`ricol_trl.envs.keydoor.KeyDoorValues` (from ``exact_values(policy, ...)``).
-        states: the visited states, ``{"pos", "has_key", "t"}`` dicts (``info["state"]`` of the
-            observation the action answered).
-        actions: the actions taken (indices or names, e.g. ``info["action_played"]``), one per state;
-            ``None`` returns the whole advantage vector of each state.
-
-    Returns:
-        ``[N]`` float64 ``A(s_n, a_n)`` when ``actions`` is given, else ``[N, n_actions]`` with
-        ``A(s_n, a)`` for every action ``a`` (zero mean under ``values.policy``).
-    """
-    states = list(states)
-    n_actions = len(values.actions)
-    if actions is None:
-        rows = [[values.advantage(s, a) for a in range(n_actions)] for s in states]
-        return torch.tensor(rows, dtype=torch.float64).reshape(len(states), n_actions)
-    actions = list(actions)
-    if len(actions) != len(states):
-        raise ValueError(f"shape mismatch: {len(states)} states but {len(actions)} actions")
-    return torch.tensor([values.advantage(s, a) for s, a in zip(states, actions)], dtype=torch.float64)

@@ -31,7 +31,7 @@ import datasets
 import torch
 
 from .envs import make_env
-from .prompts import DEFAULT_QUESTION, build_messages
+from .prompts import build_conversation
 from .scoring import ActionScorer, encode_prompt
 
 __all__ = ["episode_prompts", "make_rollout_func", "play_conversations", "episode_return_reward"]
@@ -47,34 +47,49 @@ def episode_prompts(env_id: str, seeds: Sequence[int], env_kwargs: dict | None =
     rows = []
     for seed in seeds:
         observation, _ = env.reset(seed=int(seed))
-        rows.append({"prompt": build_messages(env.instruction, observation, (), 0), "seed": int(seed)})
+        rows.append({"prompt": build_conversation(env.instruction, observation), "seed": int(seed)})
     return datasets.Dataset.from_list(rows)
 
 
 def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_episode_steps: int = 64,
                        temperature: float = 1.0, greedy: bool = False, generator: torch.Generator | None = None,
-                       env_kwargs: dict | None = None, scorer: ActionScorer | None = None) -> list[dict[str, Any]]:
-    """Play one episode per seed as one growing conversation, all episodes in lockstep.
+                       env_kwargs: dict | None = None, scorer: ActionScorer | None = None,
+                       num_envs: int = 8) -> list[dict[str, Any]]:
+    """Play one episode per seed as one growing conversation (:func:`~ricol_trl.prompts.build_conversation`),
+    ``num_envs`` episodes in lockstep at a time.
+
+    The default scorer keeps each live conversation's KV cache (``prompt_cache_size=num_envs``),
+    so a step runs only the tokens the last turn added; pass ``scorer`` to score otherwise.
 
     Returns per episode: ``prompt_ids``, ``completion_ids``, ``env_mask`` (1 on action tokens),
     ``logprobs`` (of the sampled action tokens; 0 on observation tokens), ``episode_return``,
     ``success``, ``length``.
     """
-    scorer = scorer or ActionScorer(model, tokenizer, temperature=temperature)
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    scorer = scorer or ActionScorer(model, tokenizer, temperature=temperature, prompt_cache_size=num_envs)
+    played = []
+    for start in range(0, len(seeds), num_envs):
+        played += _play_group(scorer, tokenizer, env_id, seeds[start : start + num_envs], max_episode_steps, greedy,
+                              generator, env_kwargs)
+    return played
+
+
+def _play_group(scorer, tokenizer, env_id, seeds, max_episode_steps, greedy, generator, env_kwargs):
     episodes = []
     for seed in seeds:
         env = make_env(env_id, **(env_kwargs or {}))
         observation, _ = env.reset(seed=int(seed))
-        messages = build_messages(env.instruction, observation, (), 0)
-        prompt_ids = encode_prompt(tokenizer, messages)
-        episodes.append({"env": env, "messages": messages, "prompt_ids": prompt_ids, "completion_ids": [],
-                         "env_mask": [], "logprobs": [], "episode_return": 0.0, "success": False, "length": 0,
-                         "done": False})
+        prompt_ids = encode_prompt(tokenizer, build_conversation(env.instruction, observation))
+        episodes.append({"env": env, "observation": observation, "history": [], "prompt_ids": prompt_ids,
+                         "completion_ids": [], "env_mask": [], "logprobs": [], "episode_return": 0.0,
+                         "success": False, "length": 0, "done": False})
     for step in range(max_episode_steps):
         live = [e for e in episodes if not e["done"]]
         if not live:
             break
-        scores = scorer.score([e["messages"] for e in live], [list(e["env"].actions) for e in live])
+        conversations = [build_conversation(e["env"].instruction, e["observation"], e["history"]) for e in live]
+        scores = scorer.score(conversations, [list(e["env"].actions) for e in live])
         for b, episode in enumerate(live):
             actions = list(episode["env"].actions)
             logp = scores.logprobs[b, : len(actions)]
@@ -83,7 +98,9 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
             episode["completion_ids"] += scores.completion_ids[b][index]
             episode["env_mask"] += [1] * len(scores.completion_ids[b][index])
             episode["logprobs"] += scores.token_logprobs[b][index].tolist()
+            episode["history"].append((episode["observation"], action))
             observation, reward, terminated, truncated, info = episode["env"].step(action)
+            episode["observation"] = observation
             episode["episode_return"] += float(reward)
             episode["length"] += 1
             if terminated or truncated or step + 1 == max_episode_steps:
@@ -91,11 +108,7 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
                 episode["success"] = bool(info.get("success", terminated and reward > 0))
                 continue
             # the observation turn: what the chat template puts between this answer and the next one
-            episode["messages"] = episode["messages"] + [
-                {"role": "assistant", "content": action},
-                {"role": "user", "content": f"Observation:\n{observation}\n\n{DEFAULT_QUESTION}"},
-            ]
-            full = encode_prompt(tokenizer, episode["messages"])
+            full = encode_prompt(tokenizer, build_conversation(episode["env"].instruction, observation, episode["history"]))
             so_far = episode["prompt_ids"] + episode["completion_ids"]
             if full[: len(so_far)] != so_far:
                 raise RuntimeError("the chat template does not extend the conversation token by token; "
@@ -108,7 +121,8 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
         env = episode.pop("env")
         if hasattr(env, "close"):
             env.close()
-        del episode["messages"], episode["done"]
+        for key in ("observation", "history", "done"):
+            del episode[key]
     return episodes
 
 

@@ -42,8 +42,8 @@ from typing import Sequence
 import torch
 
 from .scoring import (
-    _cache_argument,
-    _output_cache,
+    cache_argument,
+    output_cache,
     attention_mask_for,
     common_prefix_length,
     expanded_cache,
@@ -89,7 +89,7 @@ def _prefix_cache(model, prefix: Sequence[int], batch: int):
     output = model(input_ids=torch.tensor([list(prefix)], device=device),
                    position_ids=torch.arange(len(prefix), device=device)[None],
                    use_cache=True, logits_to_keep=1)   # no prefix position predicts an action: one logit row, unused
-    return expanded_cache([(layer.keys, layer.values) for layer in _output_cache(output).layers], batch)
+    return expanded_cache([(layer.keys, layer.values) for layer in output_cache(output).layers], batch)
 
 
 def _packed_logits(model, prompt_ids, completions, share_prefix: bool):
@@ -111,7 +111,7 @@ def _packed_logits(model, prompt_ids, completions, share_prefix: bool):
         [ids[shared:] for ids in prompt_ids], completions, offset=shared)
     keep = sorted({p for per_state in predictors for preds in per_state for p in preds})
     column = {p: j for j, p in enumerate(keep)}
-    cache = {_cache_argument(base): _prefix_cache(model, prompt_ids[0][:shared], len(prompt_ids))} if shared else {}
+    cache = {cache_argument(base): _prefix_cache(model, prompt_ids[0][:shared], len(prompt_ids))} if shared else {}
     logits = model(input_ids=input_ids.to(device), attention_mask=attention_mask_for(base, allowed).to(device),
                    position_ids=positions.to(device), use_cache=bool(shared),
                    logits_to_keep=torch.tensor(keep, device=device), **cache).logits

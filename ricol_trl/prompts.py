@@ -18,6 +18,11 @@ places of :data:`FEEDBACK_POSITIONS`:
 
 A prompt with ``feedback=None`` is byte-identical to the policy's own prompt, so pi and pi' differ
 only by the inserted text.
+
+:func:`build_conversation` is the other shape: the whole episode as one growing chat (every
+observation a user turn asking for the next action, every action an assistant turn), the policy of
+multi-turn GRPO. Its first turn is :func:`build_messages`' prompt with no history, and each step's
+conversation extends the previous step's by two messages.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ __all__ = [
     "DEFAULT_QUESTION",
     "FEEDBACK_HEADER",
     "build_messages",
+    "build_conversation",
     "split_messages",
     "with_feedback",
 ]
@@ -80,6 +86,28 @@ def build_messages(
         parts.append(f"{FEEDBACK_HEADER}\n{feedback}")
     parts.append(question)
     messages.append({"role": "user", "content": "\n\n".join(parts)})
+    return messages
+
+
+def _observation_turn(observation: str, question: str) -> dict[str, str]:
+    return {"role": "user", "content": f"Observation:\n{observation}\n\n{question}"}
+
+
+def build_conversation(
+    instruction: str,
+    observation: str,
+    history: Sequence[tuple[str, str]] = (),
+    question: str = DEFAULT_QUESTION,
+) -> list[dict[str, str]]:
+    """The whole episode so far as one chat: the instruction, then for every earlier
+    ``(observation, action)`` pair of ``history`` the observation's turn and the action's, then
+    the current observation's turn. With no history it equals ``build_messages(instruction,
+    observation, (), 0)``."""
+    messages = [{"role": "system", "content": instruction}]
+    for past_observation, past_action in history:
+        messages.append(_observation_turn(past_observation, question))
+        messages.append({"role": "assistant", "content": past_action})
+    messages.append(_observation_turn(observation, question))
     return messages
 
 

@@ -39,6 +39,7 @@ import torch
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
     "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
+    "cache_argument", "output_cache",
     "uniform_logprobs",
 ]
 
@@ -219,7 +220,7 @@ def expanded_cache(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], batch: i
     return cache
 
 
-def _cache_argument(model) -> str:
+def cache_argument(model) -> str:
     """transformers >= 5.x names the KV-cache argument ``cache`` (``past_key_values`` before).
 
     Looked up on the wrapped model, as DDP's and PEFT's ``forward`` only take ``**kwargs``."""
@@ -229,7 +230,7 @@ def _cache_argument(model) -> str:
     return "cache" if "cache" in parameters else "past_key_values"
 
 
-def _output_cache(output):
+def output_cache(output):
     """The KV cache a forward with ``use_cache=True`` returned (``cache`` in transformers >= 5)."""
     return getattr(output, "cache", None) or getattr(output, "past_key_values", None)
 
@@ -261,6 +262,12 @@ class ActionScorer:
         min_extension: extend a cached prefix to a batch's longer common prefix only when that
             adds at least this many tokens (default 16; a shorter extension costs an extra
             forward call for little saving).
+        prompt_cache_size: keep the KV cache of up to this many whole prompts (LRU; default 0,
+            off). A prompt that extends a kept one -- the next turn of a growing conversation, as
+            in multi-turn GRPO -- is then run on its new tokens only, and replaces the one it
+            extends. Prompts are scored one at a time in this mode (their kept prefixes differ in
+            length). Each kept prompt holds its keys and values in memory: for SmolLM2-135M in
+            fp32, 46 KB per token. ``method="packed"`` only.
     """
 
     def __init__(
@@ -274,6 +281,7 @@ class ActionScorer:
         precision: str = "fp32",
         prefix_cache_size: int = 8,
         min_extension: int = 16,
+        prompt_cache_size: int = 0,
     ):
         if method not in SCORING_METHODS:
             raise ValueError(f"method must be one of {SCORING_METHODS}, got {method!r}")
@@ -283,6 +291,10 @@ class ActionScorer:
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if prompt_cache_size < 0:
+            raise ValueError(f"prompt_cache_size must be >= 0, got {prompt_cache_size}")
+        if prompt_cache_size and method != "packed":
+            raise ValueError(f"prompt_cache_size needs method='packed', got method={method!r}")
         self.model = model
         self.tokenizer = tokenizer
         self.method = method
@@ -292,8 +304,10 @@ class ActionScorer:
         self.precision = precision
         self.prefix_cache_size = prefix_cache_size
         self.min_extension = min_extension
+        self.prompt_cache_size = prompt_cache_size
         self._tuner_layers: list | None = None
         self._prefix_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
+        self._prompt_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
         self._completion_cache: dict[str, list[int]] = {}
         self._suffix = completion_suffix(tokenizer) if include_end else ""
         self.stats = {"forward_calls": 0, "tokens_forwarded": 0, "prefix_hits": 0, "prefix_misses": 0}
@@ -314,9 +328,10 @@ class ActionScorer:
         return ids
 
     def clear_cache(self) -> None:
-        """Drop the shared-prefix KV caches (they are also invalidated automatically when any
-        parameter is modified in place, e.g. by an optimizer step)."""
+        """Drop the shared-prefix and kept-prompt KV caches (they are also invalidated
+        automatically when any parameter is modified in place, e.g. by an optimizer step)."""
         self._prefix_cache.clear()
+        self._prompt_cache.clear()
 
     def _weights_version(self) -> tuple:
         """A cheap fingerprint of the function the model computes now.
@@ -346,11 +361,8 @@ class ActionScorer:
         self.stats["forward_calls"] += 1
         self.stats["tokens_forwarded"] += int(input_ids.numel())
         if cache is not None:
-            kwargs[_cache_argument(module)] = cache
+            kwargs[cache_argument(module)] = cache
         return module(input_ids=input_ids, **kwargs)
-
-    def _log_softmax(self, logits: torch.Tensor) -> torch.Tensor:
-        return torch.log_softmax(logits.float() / self.temperature, dim=-1)
 
     # ------------------------------------------------------------------ public API
     @torch.no_grad()
@@ -403,8 +415,10 @@ class ActionScorer:
         self.model.eval()
         try:
             with self._autocast():
-                for start in range(0, len(order), self.batch_size):
-                    chunk = order[start : start + self.batch_size]
+                # kept prompts differ in length, so with them each prompt is its own batch
+                batch_size = 1 if self.prompt_cache_size else self.batch_size
+                for start in range(0, len(order), batch_size):
+                    chunk = order[start : start + batch_size]
                     lp, lg = run([prompt_ids[i] for i in chunk], [completions[i] for i in chunk], return_logits)
                     for j, i in enumerate(chunk):
                         token_logprobs[i] = lp[j]
@@ -462,7 +476,7 @@ class ActionScorer:
 
     def _run_prompt(self, ids: list[int]):
         output = self._call(self.model, torch.tensor([ids], device=self.device), use_cache=True)
-        return output.logits, _output_cache(output)
+        return output.logits, output_cache(output)
 
     def _score_cache_copy(self, prompt_ids, completions, return_logits):
         out_lp, out_lg = [], []
@@ -531,7 +545,7 @@ class ActionScorer:
             cache=cache,
             use_cache=True,
         )
-        layers = [(layer.keys, layer.values) for layer in _output_cache(output).layers]
+        layers = [(layer.keys, layer.values) for layer in output_cache(output).layers]
         self._prefix_cache[(tuple(first[:common]), version)] = layers
         while len(self._prefix_cache) > self.prefix_cache_size:
             self._prefix_cache.popitem(last=False)
@@ -539,8 +553,45 @@ class ActionScorer:
 
     _expanded_cache = staticmethod(expanded_cache)   # the name benchmarks/scoring_benchmark.py uses
 
+    def _kept_prompt(self, ids: list[int]) -> tuple[int, list | None, tuple | None]:
+        """The longest kept prompt that ``ids`` starts with: ``(tokens it covers, its KV tensors,
+        its key)``; without one, the shared-prefix cache's best (reused, not stored)."""
+        version = (self._weights_version(), self.precision)
+        best_key = None
+        for key in self._prompt_cache:
+            tokens, key_version = key
+            if (key_version == version and len(tokens) <= len(ids) and (best_key is None or len(tokens) > len(best_key[0]))
+                    and tuple(ids[: len(tokens)]) == tokens):
+                best_key = key
+        if best_key is None:
+            shared, layers = self._prefix([ids])
+            return shared, layers, None
+        self.stats["prefix_hits"] += 1
+        self._prompt_cache.move_to_end(best_key)
+        # the prompt's last token runs with its continuations, so at most len(ids) - 1 come from the cache
+        shared = min(len(best_key[0]), len(ids) - 1)
+        layers = [(keys[:, :, :shared], values[:, :, :shared]) for keys, values in self._prompt_cache[best_key]]
+        return shared, layers, best_key
+
+    def _keep_prompt(self, ids: list[int], cache, extended: tuple | None) -> None:
+        """Keep the KV of ``ids`` (the first ``len(ids)`` positions of a packed forward's cache:
+        the prompt comes before its continuations); the kept prompt it extends is dropped."""
+        key = (tuple(ids), (self._weights_version(), self.precision))
+        if key in self._prompt_cache:       # another conversation at the same point already kept it
+            return
+        n = len(ids)
+        self._prompt_cache[key] = [(layer.keys[:, :, :n], layer.values[:, :, :n]) for layer in cache.layers]
+        if extended is not None and len(extended[0]) < n:
+            self._prompt_cache.pop(extended, None)
+        while len(self._prompt_cache) > self.prompt_cache_size:
+            self._prompt_cache.popitem(last=False)
+
     def _score_packed(self, prompt_ids, completions, return_logits):
-        shared, prefix_layers = self._prefix(prompt_ids)
+        keep = bool(self.prompt_cache_size)
+        if keep:    # one prompt per batch in this mode
+            shared, prefix_layers, extended = self._kept_prompt(prompt_ids[0])
+        else:
+            shared, prefix_layers = self._prefix(prompt_ids)
         batch = len(prompt_ids)
         input_ids, positions, allowed, predictors, targets = pack_continuations(
             [ids[shared:] for ids in prompt_ids], completions, offset=shared
@@ -555,8 +606,10 @@ class ActionScorer:
             attention_mask=mask.to(self.device),
             position_ids=positions.to(self.device),
             cache=cache,
-            use_cache=cache is not None,
+            use_cache=keep or cache is not None,
         )
+        if keep:
+            self._keep_prompt(prompt_ids[0], output_cache(output), extended)
         if decoder is not None:
             hidden = output.last_hidden_state
         else:

@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from ricol_trl.advantages import (
-    exact_keydoor_advantages,
     gigpo_advantages,
     monte_carlo_advantages,
     ricl_advantages,
@@ -17,7 +16,7 @@ from ricol_trl.advantages import (
     token_awr_weights,
     token_ricl_advantages,
 )
-from ricol_trl.envs.keydoor import enumerate_states, exact_values, optimal_policy, uniform_policy
+from ricol_trl.experts.keydoor import enumerate_states, exact_advantages, exact_values, uniform_policy
 
 NEG_INF = -math.inf
 
@@ -138,7 +137,7 @@ def test_ricl_exact_keydoor_recovery():
     # If pi' is the exact KL-regularised improvement pi exp(A_exact / beta) / Z, RICL returns A_exact.
     values = exact_values(uniform_policy(length=5), length=5)
     states = enumerate_states(length=5, start="middle")
-    exact = exact_keydoor_advantages(values, states)  # [N, 2]
+    exact = exact_advantages(values, states)  # [N, 2]
     pi = torch.tensor(np.array([values.policy[s["t"], s["pos"], int(s["has_key"])] for s in states]))
     beta = 0.5
     logq = torch.log_softmax(pi.log() + exact / beta, dim=-1)
@@ -416,28 +415,6 @@ def test_gigpo_validates_its_inputs():
         _gigpo(GIGPO_ROWS, step_weight=-1.0)
     with pytest.raises(ValueError, match="shape mismatch"):
         gigpo_advantages([0.0, 1.0], ["A", "A"], [0, 1], [1, 1], ["x"])
-
-
-def test_exact_keydoor_advantages():
-    values = exact_values(optimal_policy(length=7), length=7)
-    states = enumerate_states(length=7, start="middle")[:20]
-    actions = [i % 2 for i in range(len(states))]
-    A = exact_keydoor_advantages(values, states, actions)
-    assert A.shape == (20,) and A.dtype == torch.float64
-    for a_hat, s, a in zip(A.tolist(), states, actions):
-        assert a_hat == values.A[s["t"], s["pos"], int(s["has_key"]), a]
-    # action names work, and the full vectors are the rows of values.A
-    names = [values.actions[a] for a in actions]
-    assert torch.equal(exact_keydoor_advantages(values, states, names), A)
-    full = exact_keydoor_advantages(values, states)
-    assert full.shape == (20, 2)
-    for row, s in zip(full, states):
-        assert row.tolist() == values.A[s["t"], s["pos"], int(s["has_key"])].tolist()
-    # documented example: under the optimal policy A(start, "go right") = -2 * 0.9 / 21
-    start = {"pos": 3, "has_key": False, "t": 0}
-    assert exact_keydoor_advantages(values, [start], ["go right"]).item() == pytest.approx(-2 * 0.9 / 21)
-    with pytest.raises(ValueError, match="2 states but 1 actions"):
-        exact_keydoor_advantages(values, states[:2], [0])
 
 
 # ----------------------------------------------------------------------------------------------

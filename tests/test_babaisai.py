@@ -15,16 +15,14 @@ from ricol_trl.envs.babaisai import (
     GYM_IDS,
     BabaIsAIEnv,
     BabaIsAIGame,
-    BabaIsAIHindsightReflector,
-    explain_plan,
     generate_level,
     gym_id,
     level_config,
     observation_text,
-    plan,
     render_png,
-    search,
 )
+from ricol_trl.experts.babaisai import explain_plan, lower_bound, plan, search
+from ricol_trl.reflectors import BabaIsAIReflector
 from ricol_trl.envs.babaisai.text import NO_YOU_NOTICE, describe_offset, objects_text, rules_text
 
 SPEC_EXAMPLE = """Active rules:
@@ -413,8 +411,6 @@ def test_expert_plans_win_on_hard_families(name, seed):
 
 
 def test_lower_bound_is_admissible_along_optimal_plans():
-    from ricol_trl.envs.babaisai.expert import lower_bound
-
     for name, seed in [("make_win", 1), ("two_room-break_stop-goto_win", 0), ("two_room-make_you-make_win", 0),
                        ("two_room-make_wall_win", 1), ("two_room-goto_win-distr_win_rule", 0)]:
         g = generate_level(name, np.random.RandomState(seed))
@@ -434,7 +430,7 @@ def test_plan_respects_budget_and_depth():
 def test_reflector_feedback():
     env = make_env("babaisai/goto_win")
     _, info = env.reset(seed=0)
-    reflector = BabaIsAIHindsightReflector(max_nodes=10_000)
+    reflector = BabaIsAIReflector(max_nodes=10_000)
     good = reflector.feedback_for_state(info["state"], "left")
     assert good.startswith("Good move: 'left'") and "door, which is WIN" in good
     bad = reflector.feedback_for_state(info["state"], "right")
@@ -445,12 +441,12 @@ def test_reflector_feedback():
     g = generate_level("make_win", np.random.RandomState(0))
     words = explain_plan(g, plan(g))
     assert "makes '" in words and "which is WIN" in words
-    assert reflector.feedback_for_trajectory([g.to_state()], [plan(g)[0]])[0].startswith("Good move")
+    assert reflector.feedback_for_state(g.to_state(), plan(g)[0]).startswith("Good move")
 
 
 def test_reflector_says_none_without_a_plan():
     g = game({(2, 2): "baba", **rule("baba", "you", 1, 8)})  # nothing can ever be WIN
-    assert BabaIsAIHindsightReflector(max_nodes=1000).feedback_for_state(g.to_state(), "up") is None
+    assert BabaIsAIReflector(max_nodes=1000).feedback_for_state(g.to_state(), "up") is None
 
 
 # -- renderer -----------------------------------------------------------------------------------

@@ -47,3 +47,17 @@ def test_one_grpo_trainer_step_with_the_rollout_function(tmp_path):
     assert len(logged) == 1
     # completion length counts only the action tokens (env_mask), 2-4 tokens per step
     assert 2 <= logged[0]["completions/mean_length"] <= 4 * 4
+
+
+def test_kept_conversation_caches_play_the_same_episodes():
+    model, tokenizer = make_tiny_model()
+    from ricol_trl.scoring import ActionScorer
+
+    cached = play_conversations(model, tokenizer, "keydoor", seeds=[0, 1, 2], max_episode_steps=5, greedy=True,
+                                num_envs=2)
+    plain = play_conversations(model, tokenizer, "keydoor", seeds=[0, 1, 2], max_episode_steps=5, greedy=True,
+                               scorer=ActionScorer(model, tokenizer))
+    for a, b in zip(cached, plain):
+        assert a["completion_ids"] == b["completion_ids"] and a["env_mask"] == b["env_mask"]
+        assert torch.allclose(torch.tensor(a["logprobs"]), torch.tensor(b["logprobs"]), atol=1e-5)
+        assert a["length"] == b["length"] and a["episode_return"] == b["episode_return"]

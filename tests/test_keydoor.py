@@ -1,26 +1,23 @@
-"""Tests of the 1-D key-door corridor (ricol_trl.envs.keydoor): mechanics and exact values."""
+"""Tests of the 1-D key-door corridor (ricol_trl.envs.keydoor): mechanics, and its exact solution
+(ricol_trl.experts.keydoor)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from ricol_trl.envs import is_text_env, make_env
 from ricol_trl.envs.base import invalid_action_notice
-from ricol_trl.envs.keydoor import (
-    ENV_IDS,
-    GYM_ID,
-    MISSION,
-    KeyDoorEnv,
+from ricol_trl.envs.keydoor import ENV_IDS, GYM_ID, MISSION, KeyDoorEnv, make, success_reward_at, transition
+from ricol_trl.experts.keydoor import (
     KeyDoorValues,
     advantage_of,
     enumerate_states,
+    exact_advantages,
     exact_values,
-    make,
     optimal_policy,
     state_distribution,
-    success_reward_at,
-    transition,
     uniform_policy,
 )
 
@@ -358,7 +355,7 @@ def test_callable_stationary_and_table_policies_agree():
 
     np.testing.assert_allclose(exact_values(as_dict, length=6, max_steps=10).Q, from_table.Q)
     env = KeyDoorEnv(length=6, max_steps=10)
-    np.testing.assert_allclose(env.exact_values(stationary).V, from_table.V)
+    np.testing.assert_allclose(exact_values(stationary, **env.dynamics_kwargs()).V, from_table.V)
 
 
 def test_policy_validation_errors():
@@ -447,7 +444,7 @@ def test_monte_carlo_returns_match_exact_values():
     # a noisy optimal policy: successes at many different times, so the time-dependent reward and
     # the truncation both matter (one step less of horizon would be off by ~11 standard errors)
     table = 0.6 * optimal_policy(5, 12) + 0.4 * uniform_policy(5, 12)
-    values = env.exact_values(table)
+    values = exact_values(table, **env.dynamics_kwargs())
     mean, se = _monte_carlo(env, table, 2000, rng)
     assert abs(mean - values.initial_value()) < 4 * se + 1e-3
     assert abs(exact_values(table[:11], 5, 11).initial_value() - values.initial_value()) > 8 * se
@@ -459,14 +456,14 @@ def test_monte_carlo_returns_match_exact_values():
     env = KeyDoorEnv(length=4, max_steps=10, pickup_action=True, start="random")
     env.reset(seed=0)
     table = rng.dirichlet([2, 2, 1], size=(10, 4, 2))
-    values = env.exact_values(table)
+    values = exact_values(table, **env.dynamics_kwargs())
     mean, se = _monte_carlo(env, table, 2000, rng)
     assert abs(mean - values.initial_value("random")) < 4 * se + 1e-3
 
 
 def test_advantage_of_with_env_states():
     env = KeyDoorEnv()
-    values = env.exact_values(optimal_policy(**env.dynamics_kwargs()))
+    values = exact_values(optimal_policy(**env.dynamics_kwargs()), **env.dynamics_kwargs())
     _, info = env.reset()
     total = 0.0
     for action in ["go right", "go left"] + ["go left"] * 3 + ["go right"] * 6:
@@ -476,3 +473,25 @@ def test_advantage_of_with_env_states():
     # the detour (right then back) cost exactly its advantage: sum of A = return - V(start)
     assert terminated
     assert total == pytest.approx((1 - 0.9 * 11 / 21) - values.initial_value())
+
+
+def test_exact_advantages():
+    values = exact_values(optimal_policy(length=7), length=7)
+    states = enumerate_states(length=7, start="middle")[:20]
+    actions = [i % 2 for i in range(len(states))]
+    A = exact_advantages(values, states, actions)
+    assert A.shape == (20,) and A.dtype == torch.float64
+    for a_hat, s, a in zip(A.tolist(), states, actions):
+        assert a_hat == values.A[s["t"], s["pos"], int(s["has_key"]), a]
+    # action names work, and the full vectors are the rows of values.A
+    names = [values.actions[a] for a in actions]
+    assert torch.equal(exact_advantages(values, states, names), A)
+    full = exact_advantages(values, states)
+    assert full.shape == (20, 2)
+    for row, s in zip(full, states):
+        assert row.tolist() == values.A[s["t"], s["pos"], int(s["has_key"])].tolist()
+    # documented example: under the optimal policy A(start, "go right") = -2 * 0.9 / 21
+    start = {"pos": 3, "has_key": False, "t": 0}
+    assert exact_advantages(values, [start], ["go right"]).item() == pytest.approx(-2 * 0.9 / 21)
+    with pytest.raises(ValueError, match="2 states but 1 actions"):
+        exact_advantages(values, states[:2], [0])

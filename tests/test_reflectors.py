@@ -11,8 +11,8 @@ import pytest
 from fake_openai import FakeOpenAI
 
 from ricol_trl.envs import make_env
+from ricol_trl.experts.babyai import BABYAI_ACTIONS, in_view, plan_babyai
 from ricol_trl.reflectors import (
-    BABYAI_ACTIONS,
     DEFAULT_TEMPLATE,
     FEEDBACK_COLUMNS,
     BabyAIHindsightReflector,
@@ -27,7 +27,6 @@ from ricol_trl.reflectors import (
     hindsight_views,
     parse_episode_feedback,
     parse_feedback,
-    plan_babyai,
     reflect_dataset,
 )
 from ricol_trl.rollout import RandomPolicy, collect_rollouts
@@ -503,8 +502,6 @@ def test_babyai_feedback_wording_on_hand_built_states():
 
 @pytest.mark.parametrize("task", ["goto", "open"])  # open: several rooms, walls and doors occlude
 def test_babyai_in_view_is_minigrids_visibility(task):
-    from ricol_trl.reflectors.babyai import in_view
-
     env = make_env(f"babyai/{task}")
     compared = 0
     for seed in range(3):

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ricol_trl.models import make_tiny_model
-from ricol_trl.prompts import build_messages
+from ricol_trl.prompts import build_conversation, build_messages
 from ricol_trl.scoring import ActionScorer, completion_suffix, encode_prompt
 
 ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
@@ -96,6 +96,48 @@ def test_single_prompt_batches_reuse_but_do_not_store_prefix():
     assert scorer.stats["prefix_hits"] >= 2 and len(scorer._prefix_cache) == 1
     reference = ActionScorer(model, tokenizer, method="naive").score(make_prompts(2), ACTIONS)
     assert torch.allclose(scores.sequence_logprobs, reference.sequence_logprobs, atol=1e-5)
+
+
+def test_kept_prompts_score_growing_conversations_from_their_last_turn(tiny):
+    model, tokenizer = tiny
+    scorer = ActionScorer(model, tokenizer, prompt_cache_size=2)
+    reference = ActionScorer(model, tokenizer, method="naive")
+    # two conversations in lockstep, each turn extending the last one's messages
+    histories = [[], []]
+    for turn in range(3):
+        conversations = [build_conversation(INSTRUCTION, f"a wall {turn + c} steps forward", histories[c]) for c in (0, 1)]
+        before = scorer.stats["tokens_forwarded"]
+        scores = scorer.score(conversations, ACTIONS)
+        forwarded = scorer.stats["tokens_forwarded"] - before
+        expected = reference.score(conversations, ACTIONS)
+        assert torch.allclose(scores.sequence_logprobs, expected.sequence_logprobs, atol=1e-5)
+        for b in range(2):
+            for k in range(len(ACTIONS)):
+                assert torch.allclose(scores.token_logprobs[b][k], expected.token_logprobs[b][k], atol=1e-5)
+        continuations = 2 * sum(len(scorer.completion_ids(a)) for a in ACTIONS)
+        full = sum(len(encode_prompt(tokenizer, c)) for c in conversations)
+        if turn:    # only the new turns ran (plus the continuations), not the whole conversations
+            assert forwarded - continuations < full / 2
+        # one kept prompt per conversation: each turn replaces the one it extends
+        assert len(scorer._prompt_cache) == 2
+        for c in (0, 1):
+            histories[c].append((f"a wall {turn + c} steps forward", ACTIONS[turn]))
+    with pytest.raises(ValueError, match="prompt_cache_size needs method='packed'"):
+        ActionScorer(model, tokenizer, method="naive", prompt_cache_size=2)
+
+
+def test_kept_prompts_are_invalidated_by_a_weight_change():
+    model, tokenizer = make_tiny_model(seed=1)
+    scorer = ActionScorer(model, tokenizer, prompt_cache_size=4)
+    first = build_conversation(INSTRUCTION, "a wall 2 steps forward")
+    scorer.score([first], ACTIONS)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    longer = build_conversation(INSTRUCTION, "a ball", [("a wall 2 steps forward", "go forward")])
+    scores = scorer.score([longer], ACTIONS)
+    expected = ActionScorer(model, tokenizer, method="naive").score([longer], ACTIONS)
+    assert torch.allclose(scores.sequence_logprobs, expected.sequence_logprobs, atol=1e-5)
 
 
 def test_temperature_and_per_state_action_sets(tiny):

@@ -18,7 +18,7 @@ makes reflections reproducible and cheap to recompute. See ``docs/reflectors.md`
 """
 
 from .babaisai import BabaIsAIReflector
-from .babyai import BABYAI_ACTIONS, BabyAIHindsightReflector, BabyAIPlan, plan_babyai
+from .babyai import BabyAIHindsightReflector
 from .base import HindsightView, Reflection, Reflector, ScriptedReflector, hindsight_views
 from .cache import ReflectionCache
 from .dataset import FEEDBACK_COLUMNS, reflect_dataset
@@ -66,9 +66,6 @@ __all__ = [
     "OpenAIReflector",
     "DEFAULT_BASE_URL",
     "BabyAIHindsightReflector",
-    "BabyAIPlan",
-    "plan_babyai",
-    "BABYAI_ACTIONS",
     "KeyDoorHindsightReflector",
     "BabaIsAIReflector",
     "NoisyReflector",

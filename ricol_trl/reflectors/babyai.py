@@ -3,66 +3,26 @@
 This is the hand-crafted feedback of the paper's section 6.6 (and the reflector of the offline
 demo). For every step, :class:`BabyAIHindsightReflector` reads the true state recorded in the
 row's ``env_state`` (agent pose, carried object, the full grid and the mission's targets, see
-:meth:`ricol_trl.envs.babyai.BabyAITextEnv.state`), plans with :func:`plan_babyai` and says in
+:meth:`ricol_trl.envs.babyai.BabyAITextEnv.state`), plans with
+:func:`ricol_trl.experts.babyai.plan_babyai` and says in
 plain words whether the action taken was on a shortest path to success and, if not, which action
 is and why.
-
-The planner
------------
-:func:`plan_babyai` is a breadth-first search over ``(x, y, direction, carried object, grid
-changes, subgoal index)``, stepping minigrid's own rules on the decoded grid: turns, moving onto
-free cells and open doors, picking up keys/balls/boxes, dropping on a free cell, opening and
-unlocking doors (with the key of the door's colour). The subgoals are the mission's targets not yet
-completed, in order, and each completes exactly as minigrid's verifier decides:
-
-* ``goto``: the agent faces an object matching the description;
-* ``pickup``: ``pick up`` with empty hands takes a matching object;
-* ``open``: ``toggle`` opens a matching door (a locked one needs its key: fetch it first);
-* ``putnext`` (targets ``move`` + ``next_to``): ``drop`` the carried ``move`` object on a cell
-  next to (not diagonally) a ``next_to`` object;
-* ``pick_up_seq_go_to``: the ``pickup`` target, then the ``goto`` one (a step can finish both).
-
-The search follows every rule (any object may be picked up, e.g. to clear a way, dropped on any
-free cell, a box destroyed by ``toggle``; only destroying an object the mission needs is left
-out); past ``max_states`` states it falls back to a pruned search that handles objects only when
-that serves the mission (a target, the key of a locked target door; dropping to free the hands,
-to finish a put-next or to go to a carried target). It tracks, for every state, the set of first
-actions that reach it in the fewest steps, so it returns the exact set of **optimal actions**
-(every action that starts some shortest path) and the distance; both were checked against a
-brute-force search over copies of the real minigrid environment. Known gap: minigrid's ``goto`` verifier
-remembers a target's old position while it is carried (until the next ``drop``); the planner
-does not exploit that.
 """
 
 from __future__ import annotations
 
 import json
 from collections import OrderedDict
-from dataclasses import dataclass, field
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any
 
-from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, OBJECT_TO_IDX, STATE_TO_IDX
-
-from ..envs.babyai import ACTIONS
+from ..experts.babyai import (
+    BABYAI_ACTIONS, BOX, CARRIABLE, COLOR_NAMES, DOOR, DROP, DX, DY, EMPTY, FORWARD, KEY, LEFT, LOCKED, OBJECT_NAMES,
+    OPEN, PICKUP, RIGHT, TOGGLE, BabyAIPlan, BabyAIWorld, ObjectDesc, cell_noun, in_view, plan_babyai,
+)
 from .base import HindsightView, Reflection, ScriptedReflector, action_of
 
-__all__ = ["BabyAIPlan", "plan_babyai", "in_view", "BabyAIHindsightReflector", "BABYAI_ACTIONS"]
-
-#: BabyAI-Text's action set, in minigrid's index order (:data:`ricol_trl.envs.babyai.ACTIONS`).
-BABYAI_ACTIONS = tuple(ACTIONS)
-_LEFT, _RIGHT, _FORWARD, _PICKUP, _DROP, _TOGGLE = range(6)
-
-# minigrid's own index tables: the planner reads states in minigrid's encoding
-_OBJECTS = list(OBJECT_TO_IDX)
-_COLORS = list(COLOR_TO_IDX)
-_OBJ = dict(OBJECT_TO_IDX)
-_COL = dict(COLOR_TO_IDX)
-_EMPTY, _WALL, _FLOOR, _DOOR, _KEY, _BALL, _BOX, _GOAL = (_OBJ[n] for n in ("empty", "wall", "floor", "door", "key", "ball", "box", "goal"))
-_OPEN, _CLOSED, _LOCKED = (STATE_TO_IDX[n] for n in ("open", "closed", "locked"))
-_EMPTY_CELL = (_EMPTY, 0, 0)
-_CARRIABLE = (_KEY, _BALL, _BOX)
-_DX = tuple(int(v[0]) for v in DIR_TO_VEC)  # directions: 0 east, 1 south, 2 west, 3 north
-_DY = tuple(int(v[1]) for v in DIR_TO_VEC)
+__all__ = ["BabyAIHindsightReflector", "STYLES", "UNSEEN_RULES"]
 
 #: The phrasings of :class:`BabyAIHindsightReflector` (see its ``style`` argument).
 STYLES = ("brief", "action", "recommend")
@@ -71,326 +31,22 @@ STYLES = ("brief", "action", "recommend")
 UNSEEN_RULES = ("plan", "search")
 #: The action of the ``"search"`` rule: turning one way only scans a room in at most three turns.
 SEARCH_ACTION = "turn left"
-#: BabyAI's egocentric view (minigrid's ``agent_view_size`` of every BabyAI level).
-VIEW_SIZE = 7
 
 #: Which optimal action is recommended when several are (and the one taken is not among them).
 PREFERENCE = ("pick up", "toggle", "drop", "go forward", "turn left", "turn right")
-
-
-@dataclass(frozen=True)
-class _Desc:
-    type: int
-    color: int | None
-
-    def matches(self, cell: Sequence[int] | None) -> bool:
-        return cell is not None and cell[0] == self.type and (self.color is None or cell[1] == self.color)
-
-    def noun(self) -> str:
-        kind = _OBJECTS[self.type]
-        return f"the {_COLORS[self.color]} {kind}" if self.color is not None else f"the {kind}"
-
-
-@dataclass
-class _Stage:
-    role: str  # goto, pickup, open, putnext
-    desc: _Desc
-    fixed: _Desc | None = None  # putnext: the object to put the carried one next to
-    key_colors: frozenset = frozenset()  # open: colours of locked matching doors
-
-
-def _noun(cell: Sequence[int]) -> str:
-    kind = _OBJECTS[cell[0]]
-    if kind == "wall":
-        return "the wall"
-    color = _COLORS[cell[1]] if 0 <= cell[1] < len(_COLORS) else ""
-    if kind == "door":
-        state = {_OPEN: "open", _CLOSED: "closed", _LOCKED: "locked"}.get(cell[2], "")
-        return f"the {state} {color} door".replace("  ", " ")
-    return f"the {color} {kind}"
 
 
 def _steps(n: int) -> str:
     return f"{n} step" if n == 1 else f"{n} steps"
 
 
-class _World:
-    """The decoded grid and the mission's remaining subgoals of one recorded state."""
-
-    def __init__(self, state: dict[str, Any]):
-        grid = state["grid"]
-        self.width = len(grid)
-        self.height = len(grid[0]) if grid else 0
-        self.base = [[tuple(int(v) for v in cell) for cell in column] for column in grid]
-        self.stages: list[_Stage] = []
-        targets = [t for t in state.get("targets") or [] if not t.get("completed")]
-        i = 0
-        while i < len(targets):
-            target = targets[i]
-            desc = self._desc(target)
-            if target["role"] == "move":
-                fixed = self._desc(targets[i + 1]) if i + 1 < len(targets) else None
-                self.stages.append(_Stage("putnext", desc, fixed))
-                i += 2
-                continue
-            if target["role"] == "next_to":  # a lone next_to (should not happen): skip it
-                i += 1
-                continue
-            stage = _Stage(target["role"], desc)
-            if stage.role == "open":
-                stage.key_colors = frozenset(
-                    cell[1]
-                    for column in self.base
-                    for cell in column
-                    if desc.matches(cell) and cell[2] == _LOCKED
-                )
-            self.stages.append(stage)
-            i += 1
-        carrying = state.get("carrying")
-        carry = None if not carrying else (_OBJ[carrying[0]], _COL[carrying[1]])
-        x, y = (int(v) for v in state["agent_pos"])
-        self.start = (x, y, int(state["agent_dir"]), carry, (), 0)
-
-    @staticmethod
-    def _desc(target: dict[str, Any]) -> _Desc:
-        color = target.get("color")
-        return _Desc(_OBJ[target["type"]], None if color is None else _COL[color])
-
-    # -- grid -------------------------------------------------------------------------------
-
-    def cell(self, x: int, y: int, overlay: tuple) -> tuple[int, int, int]:
-        for pos, value in overlay:
-            if pos[0] == x and pos[1] == y:
-                return value
-        if 0 <= x < self.width and 0 <= y < self.height:
-            return self.base[x][y]
-        return (_WALL, 0, 0)
-
-    def _set(self, overlay: tuple, x: int, y: int, value: tuple) -> tuple:
-        rest = [entry for entry in overlay if entry[0] != (x, y)]
-        if self.base[x][y] != value:
-            rest.append(((x, y), value))
-        return tuple(sorted(rest))
-
-    @staticmethod
-    def passable(cell: Sequence[int]) -> bool:
-        kind = cell[0]
-        return kind in (_EMPTY, _FLOOR, _GOAL) or (kind == _DOOR and cell[2] == _OPEN)
-
-    # -- what serves the mission ------------------------------------------------------------
-
-    def useful(self, obj: Sequence[int], k: int) -> bool:
-        """Whether holding ``obj`` (type, color) can serve a subgoal from ``k`` on."""
-        for stage in self.stages[k:]:
-            if stage.role in ("pickup", "putnext") and stage.desc.matches(obj):
-                return True
-            if stage.role == "open" and obj[0] == _KEY and obj[1] in stage.key_colors:
-                return True
-        return False
-
-    def _next_to_fixed(self, stage: _Stage, x: int, y: int, overlay: tuple) -> bool:
-        if stage.fixed is None:
-            return False
-        return any(stage.fixed.matches(self.cell(x + dx, y + dy, overlay)) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
-
-    def _drop_ok(self, carry: tuple, k: int, fx: int, fy: int, overlay: tuple) -> bool:
-        stage = self.stages[k] if k < len(self.stages) else None
-        if stage is not None and stage.role == "putnext" and stage.desc.matches(carry):
-            return self._next_to_fixed(stage, fx, fy, overlay)
-        if stage is not None and stage.role == "goto" and stage.desc.matches(carry):
-            return True
-        return not self.useful(carry, k)
-
-    def _completes(self, stage: _Stage, prev: tuple, action: int, new: tuple) -> bool:
-        x, y, d, carry, overlay, _ = new
-        fx, fy = x + _DX[d], y + _DY[d]
-        if stage.role == "goto":
-            return stage.desc.matches(self.cell(fx, fy, overlay))
-        if stage.role == "pickup":
-            return action == _PICKUP and prev[3] is None and carry is not None and stage.desc.matches(carry)
-        if stage.role == "open":
-            front = self.cell(fx, fy, overlay)
-            return action == _TOGGLE and stage.desc.matches(front) and front[2] == _OPEN
-        if stage.role == "putnext":
-            return (
-                action == _DROP
-                and prev[3] is not None
-                and stage.desc.matches(prev[3])
-                and self._next_to_fixed(stage, fx, fy, overlay)
-            )
-        return False
-
-    # -- dynamics ---------------------------------------------------------------------------
-
-    def step(self, s: tuple, a: int, relaxed: bool = False) -> tuple | None:
-        """The state after action ``a`` (``None``: the action changes nothing or, unless
-        ``relaxed``, cannot serve the mission)."""
-        x, y, d, carry, overlay, k = s
-        fx, fy = x + _DX[d], y + _DY[d]
-        if a == _LEFT:
-            new = (x, y, (d + 3) % 4, carry, overlay, k)
-        elif a == _RIGHT:
-            new = (x, y, (d + 1) % 4, carry, overlay, k)
-        else:
-            front = self.cell(fx, fy, overlay)
-            if a == _FORWARD:
-                if not self.passable(front):
-                    return None
-                new = (fx, fy, d, carry, overlay, k)
-            elif a == _PICKUP:
-                if carry is not None or front[0] not in _CARRIABLE:
-                    return None
-                if not relaxed and not self.useful(front, k):
-                    return None
-                new = (x, y, d, (front[0], front[1]), self._set(overlay, fx, fy, _EMPTY_CELL), k)
-            elif a == _DROP:
-                if carry is None or front[0] != _EMPTY:
-                    return None
-                if not relaxed and not self._drop_ok(carry, k, fx, fy, overlay):
-                    return None
-                new = (x, y, d, None, self._set(overlay, fx, fy, (carry[0], carry[1], 0)), k)
-            elif a == _TOGGLE:
-                if front[0] == _BOX and relaxed and not self.useful(front, k):
-                    new = (x, y, d, carry, self._set(overlay, fx, fy, _EMPTY_CELL), k)  # destroys the box
-                elif front[0] != _DOOR:
-                    return None
-                elif front[2] == _LOCKED:
-                    if carry != (_KEY, front[1]):
-                        return None
-                    new = (x, y, d, carry, self._set(overlay, fx, fy, (_DOOR, front[1], _OPEN)), k)
-                elif front[2] == _CLOSED:
-                    new = (x, y, d, carry, self._set(overlay, fx, fy, (_DOOR, front[1], _OPEN)), k)
-                else:
-                    if not relaxed:
-                        return None
-                    new = (x, y, d, carry, self._set(overlay, fx, fy, (_DOOR, front[1], _CLOSED)), k)
-            else:
-                return None
-        done = k
-        while done < len(self.stages) and self._completes(self.stages[done], s, a, new):
-            done += 1
-        if done != k:
-            new = new[:5] + (done,)
-        return new
-
-    def search(self, start: tuple, relaxed: bool, max_states: int) -> tuple[int, int] | None:
-        """Layered BFS; ``(distance, mask of optimal first actions)`` or ``None``."""
-        goal = len(self.stages)
-        if start[5] >= goal:
-            return 0, 0
-        layer: dict[tuple, int] = {}
-        for a in range(6):
-            new = self.step(start, a, relaxed)
-            if new is not None and new != start:
-                layer[new] = layer.get(new, 0) | (1 << a)
-        seen = {start, *layer}
-        depth = 1
-        while layer:
-            mask = 0
-            for state, m in layer.items():
-                if state[5] >= goal:
-                    mask |= m
-            if mask:
-                return depth, mask
-            if len(seen) > max_states:
-                return None
-            following: dict[tuple, int] = {}
-            for state, m in layer.items():
-                for a in range(6):
-                    new = self.step(state, a, relaxed)
-                    if new is None or new in seen:
-                        continue
-                    following[new] = following.get(new, 0) | m
-            seen.update(following)
-            layer = following
-            depth += 1
-        return None
-
-
-def in_view(state: dict[str, Any], view_size: int = VIEW_SIZE) -> list[tuple[int, int]]:
-    """The grid cells the agent sees in ``state`` (an ``env_state`` dict), as minigrid computes
-    its observation: the ``view_size`` square ahead of the agent, rotated to the agent's frame,
-    with cells hidden behind walls and closed doors removed (``Grid.process_vis``)."""
-    import numpy as np
-    from minigrid.core.grid import Grid
-
-    grid, _ = Grid.decode(np.asarray(state["grid"], dtype=np.uint8))
-    x, y = (int(v) for v in state["agent_pos"])
-    d = int(state["agent_dir"])
-    half = view_size // 2
-    top_x, top_y = {0: (x, y - half), 1: (x - half, y), 2: (x - view_size + 1, y - half), 3: (x - half, y - view_size + 1)}[d]
-    view = grid.slice(top_x, top_y, view_size, view_size)
-    for _ in range(d + 1):
-        view = view.rotate_left()
-    visible = view.process_vis(agent_pos=(half, view_size - 1))
-    cells = []
-    for i in range(view_size):
-        for j in range(view_size):
-            if not visible[i, j]:
-                continue
-            # undo the rotation: view cell (i, j) lies ``forward`` cells ahead and ``right`` to the right
-            forward, right = view_size - 1 - j, i - half
-            wx, wy = x + forward * _DX[d] - right * _DY[d], y + forward * _DY[d] + right * _DX[d]
-            if 0 <= wx < grid.width and 0 <= wy < grid.height:
-                cells.append((wx, wy))
-    return cells
-
-
-def _focus_in_view(world: "_World", state: dict[str, Any]) -> bool:
+def _focus_in_view(world: "BabyAIWorld", state: dict[str, Any]) -> bool:
     """Whether the agent sees what it must deal with now (an object of the current subgoal, or
     its own hands: carrying is always seen)."""
     focus = _focus(world, world.start)
     if focus is None or focus.kind != "object" or focus.pos is None or focus.desc is None:
         return True
     return any(focus.desc.matches(world.base[cx][cy]) for cx, cy in in_view(state))
-
-
-@dataclass
-class BabyAIPlan:
-    """What :func:`plan_babyai` found for one state.
-
-    Attributes:
-        distance: the fewest actions to complete the mission (``None``: no way found; ``0``: the
-            mission is already complete).
-        optimal_actions: every action that starts some shortest path, in :data:`BABYAI_ACTIONS`
-            order.
-        subgoal: the current subgoal in words (e.g. ``"go to the green key"``).
-    """
-
-    distance: int | None
-    optimal_actions: list[str] = field(default_factory=list)
-    subgoal: str = ""
-
-
-def _subgoal_text(world: _World, k: int) -> str:
-    if k >= len(world.stages):
-        return "done"
-    stage = world.stages[k]
-    noun = stage.desc.noun()
-    if stage.role == "goto":
-        return f"go to {noun}"
-    if stage.role == "pickup":
-        return f"pick up {noun}"
-    if stage.role == "open":
-        return f"open {noun}"
-    return f"put {noun} next to {stage.fixed.noun() if stage.fixed else 'the object'}"
-
-
-def plan_babyai(state: dict[str, Any] | str, max_states: int = 200_000) -> BabyAIPlan:
-    """Shortest-path analysis of a BabyAI state (an ``env_state`` dict or its JSON).
-
-    Returns the distance to success and every optimal action (see the module docstring).
-    """
-    if isinstance(state, str):
-        state = json.loads(state)
-    world = _World(state)
-    result = world.search(world.start, relaxed=True, max_states=max_states)
-    if result is None:  # over budget: the pruned search (objects handled only for the mission)
-        result = world.search(world.start, relaxed=False, max_states=max_states)
-    if result is None:
-        return BabyAIPlan(None, [], _subgoal_text(world, 0))
-    distance, mask = result
-    return BabyAIPlan(distance, [a for i, a in enumerate(BABYAI_ACTIONS) if mask >> i & 1], _subgoal_text(world, 0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -407,12 +63,12 @@ class _Focus:
     pos: tuple[int, int] | None = None
     purpose: str = ""
     carried: str = ""
-    desc: _Desc | None = None  # what the object is (any object it matches will do)
+    desc: ObjectDesc | None = None  # what the object is (any object it matches will do)
 
 
 def _relative(x: int, y: int, d: int, pos: tuple[int, int]) -> tuple[int, int]:
     vx, vy = pos[0] - x, pos[1] - y
-    fx, fy = _DX[d], _DY[d]
+    fx, fy = DX[d], DY[d]
     rx, ry = -fy, fx  # minigrid's right vector
     return vx * fx + vy * fy, vx * rx + vy * ry  # (forward, right)
 
@@ -430,7 +86,7 @@ def _where(forward: int, right: int) -> str:
     return " and ".join(parts) if parts else "where you stand"
 
 
-def _nearest(world: _World, s: tuple, desc: _Desc) -> tuple[int, int] | None:
+def _nearest(world: BabyAIWorld, s: tuple, desc: ObjectDesc) -> tuple[int, int] | None:
     x, y, _, _, overlay, _ = s
     best = None
     for cx in range(world.width):
@@ -443,10 +99,10 @@ def _nearest(world: _World, s: tuple, desc: _Desc) -> tuple[int, int] | None:
 
 
 def _carried_noun(carry: tuple[int, int]) -> str:
-    return f"the {_COLORS[carry[1]]} {_OBJECTS[carry[0]]}"
+    return f"the {COLOR_NAMES[carry[1]]} {OBJECT_NAMES[carry[0]]}"
 
 
-def _focus(world: _World, s: tuple) -> _Focus | None:
+def _focus(world: BabyAIWorld, s: tuple) -> _Focus | None:
     k = s[5]
     if k >= len(world.stages):
         return None
@@ -464,13 +120,13 @@ def _focus(world: _World, s: tuple) -> _Focus | None:
     if stage.role == "open":
         door_pos = _nearest(world, s, stage.desc)
         door = world.cell(*door_pos, s[4]) if door_pos is not None else None
-        if door is not None and door[2] == _LOCKED and carry != (_KEY, door[1]):
-            key = _Desc(_KEY, door[1])
-            purpose = f"to unlock the {_COLORS[door[1]]} door"
+        if door is not None and door[2] == LOCKED and carry != (KEY, door[1]):
+            key = ObjectDesc(KEY, door[1])
+            purpose = f"to unlock the {COLOR_NAMES[door[1]]} door"
             if carry is not None:
                 return _Focus("free_hands", key.noun(), None, purpose=f"to pick up {key.noun()}", carried=carried)
             return _Focus("object", key.noun(), _nearest(world, s, key), purpose=purpose, desc=key)
-        noun = f"the {_COLORS[door[1]]} door" if door is not None else stage.desc.noun()
+        noun = f"the {COLOR_NAMES[door[1]]} door" if door is not None else stage.desc.noun()
         return _Focus("object", noun, door_pos, carried=carried, desc=stage.desc)
     # putnext
     if carry is not None and stage.desc.matches(carry):
@@ -481,7 +137,7 @@ def _focus(world: _World, s: tuple) -> _Focus | None:
     return _Focus("object", stage.desc.noun(), _nearest(world, s, stage.desc), purpose="to move it", desc=stage.desc)
 
 
-def _where_text(world: _World, s: tuple, focus: _Focus) -> str:
+def _where_text(world: BabyAIWorld, s: tuple, focus: _Focus) -> str:
     if focus.kind == "free_hands":
         return f"your hands are full with {focus.carried} and you need them free {focus.purpose}"
     if focus.pos is None:
@@ -493,19 +149,19 @@ def _where_text(world: _World, s: tuple, focus: _Focus) -> str:
     return f"{focus.noun}{purpose} is {_where(forward, right)}"
 
 
-def _effect(world: _World, s: tuple, a: int, focus: _Focus, noun: str) -> str:
+def _effect(world: BabyAIWorld, s: tuple, a: int, focus: _Focus, noun: str) -> str:
     new = world.step(s, a, relaxed=True)
     x, y, d, carry, overlay, k = s
-    front = world.cell(x + _DX[d], y + _DY[d], overlay)
+    front = world.cell(x + DX[d], y + DY[d], overlay)
     finishes = new is not None and new[5] >= len(world.stages) > k
     text = None
-    if a in (_LEFT, _RIGHT):
+    if a in (LEFT, RIGHT):
         if focus.kind == "free_hands":
-            nd = (d + (3 if a == _LEFT else 1)) % 4
-            free = world.cell(x + _DX[nd], y + _DY[nd], overlay)[0] == _EMPTY
+            nd = (d + (3 if a == LEFT else 1)) % 4
+            free = world.cell(x + DX[nd], y + DY[nd], overlay)[0] == EMPTY
             text = "turns you to face a free cell" if free else "turns you toward a free spot"
         elif focus.pos is not None:
-            nd = (d + (3 if a == _LEFT else 1)) % 4
+            nd = (d + (3 if a == LEFT else 1)) % 4
             forward, right = _relative(x, y, nd, focus.pos)
             if forward == 1 and right == 0:
                 text = f"faces {noun}"
@@ -515,10 +171,10 @@ def _effect(world: _World, s: tuple, a: int, focus: _Focus, noun: str) -> str:
                 text = f"turns you onto a shortest way to {noun}"
         else:
             text = "turns you toward a free cell"
-    elif a == _FORWARD:
+    elif a == FORWARD:
         if focus.pos is not None:
             before = abs(focus.pos[0] - x) + abs(focus.pos[1] - y)
-            nx, ny = (new[0], new[1]) if new is not None else (x + _DX[d], y + _DY[d])
+            nx, ny = (new[0], new[1]) if new is not None else (x + DX[d], y + DY[d])
             after = abs(focus.pos[0] - nx) + abs(focus.pos[1] - ny)
             ahead = _relative(nx, ny, d, focus.pos)
             if ahead == (1, 0):
@@ -531,9 +187,9 @@ def _effect(world: _World, s: tuple, a: int, focus: _Focus, noun: str) -> str:
             text = "moves you toward a free spot"
         else:
             text = "moves you ahead"
-    elif a == _PICKUP:
-        text = f"picks up {_noun(front)}" if front[0] in _CARRIABLE else f"picks up {noun}"
-    elif a == _DROP:
+    elif a == PICKUP:
+        text = f"picks up {cell_noun(front)}" if front[0] in CARRIABLE else f"picks up {noun}"
+    elif a == DROP:
         if focus.kind == "free_hands":
             text = f"puts down {focus.carried} and frees your hands"
         elif focus.purpose.startswith("to put"):
@@ -542,11 +198,11 @@ def _effect(world: _World, s: tuple, a: int, focus: _Focus, noun: str) -> str:
             text = f"puts {noun} down right in front of you"
         else:
             text = f"puts down {_carried_noun(carry)}" if carry is not None else f"drops {noun}"
-    elif a == _TOGGLE:
-        if front[0] == _DOOR and front[2] == _LOCKED:
-            text = f"unlocks and opens the {_COLORS[front[1]]} door"
-        elif front[0] == _DOOR:
-            text = f"opens the {_COLORS[front[1]]} door"
+    elif a == TOGGLE:
+        if front[0] == DOOR and front[2] == LOCKED:
+            text = f"unlocks and opens the {COLOR_NAMES[front[1]]} door"
+        elif front[0] == DOOR:
+            text = f"opens the {COLOR_NAMES[front[1]]} door"
         else:
             text = f"opens {noun}"
     if finishes:
@@ -554,31 +210,31 @@ def _effect(world: _World, s: tuple, a: int, focus: _Focus, noun: str) -> str:
     return text
 
 
-def _mistake_reason(world: _World, s: tuple, a: int) -> str:
+def _mistake_reason(world: BabyAIWorld, s: tuple, a: int) -> str:
     x, y, d, carry, overlay, k = s
-    front = world.cell(x + _DX[d], y + _DY[d], overlay)
-    if a == _FORWARD:
-        return "" if world.passable(front) else f"you bump into {_noun(front)}"
-    if a == _PICKUP:
+    front = world.cell(x + DX[d], y + DY[d], overlay)
+    if a == FORWARD:
+        return "" if world.passable(front) else f"you bump into {cell_noun(front)}"
+    if a == PICKUP:
         if carry is not None:
             return "your hands are already full"
-        if front[0] not in _CARRIABLE:
+        if front[0] not in CARRIABLE:
             return "there is nothing to pick up in front of you"
-        return "" if world.useful(front, k) else f"you do not need {_noun(front)}"
-    if a == _DROP:
+        return "" if world.useful(front, k) else f"you do not need {cell_noun(front)}"
+    if a == DROP:
         if carry is None:
             return "you carry nothing to drop"
-        if front[0] != _EMPTY:
+        if front[0] != EMPTY:
             return "the cell in front of you is not free"
         return f"you still need {_carried_noun(carry)}" if world.useful(carry, k) else ""
-    if a == _TOGGLE:
-        if front[0] == _DOOR and front[2] == _LOCKED and carry != (_KEY, front[1]):
-            return f"{_noun(front)} does not open without the {_COLORS[front[1]]} key"
-        if front[0] == _DOOR and front[2] == _OPEN:
-            return f"it closes the {_COLORS[front[1]]} door"
-        if front[0] == _BOX:
-            return f"it destroys {_noun(front)}"
-        if front[0] != _DOOR:
+    if a == TOGGLE:
+        if front[0] == DOOR and front[2] == LOCKED and carry != (KEY, front[1]):
+            return f"{cell_noun(front)} does not open without the {COLOR_NAMES[front[1]]} key"
+        if front[0] == DOOR and front[2] == OPEN:
+            return f"it closes the {COLOR_NAMES[front[1]]} door"
+        if front[0] == BOX:
+            return f"it destroys {cell_noun(front)}"
+        if front[0] != DOOR:
             return "there is nothing to open in front of you"
     return ""
 
@@ -668,13 +324,13 @@ class BabyAIHindsightReflector(ScriptedReflector):
             self._cache.move_to_end(key)
             return hit
         state = json.loads(key)
-        entry = [_World(state), plan_babyai(state, max_states=self.max_states), None]
+        entry = [BabyAIWorld(state), plan_babyai(state, max_states=self.max_states), None]
         self._cache[key] = entry
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return entry
 
-    def analyse(self, env_state: str | dict[str, Any]) -> tuple[_World, BabyAIPlan]:
+    def analyse(self, env_state: str | dict[str, Any]) -> tuple[BabyAIWorld, BabyAIPlan]:
         """The (cached) decoded world and plan of a state."""
         world, result, _ = self._entry(env_state)
         return world, result

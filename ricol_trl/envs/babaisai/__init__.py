@@ -3,8 +3,8 @@
 ``make_env("babaisai/goto_win")`` builds one of BALROG's 40 levels (:data:`ENV_IDS`); Gymnasium ids
 ``ricol_trl/BabaIsAI-<id>-v0`` are registered at import (see :data:`GYM_IDS`). The package holds
 the game engine (:mod:`.engine`), the level generator (:mod:`.levels`), BALROG's observation text
-(:mod:`.text`), the text environment (:mod:`.env`), a BFS planning expert with a hindsight
-reflector (:mod:`.expert`) and a PNG renderer (:mod:`.render`).
+(:mod:`.text`), the text environment (:mod:`.env`) and a PNG renderer (:mod:`.render`); the
+planning expert is :mod:`ricol_trl.experts.babaisai`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from typing import Any
 from ..gym_registration import register_gymnasium
 from .engine import ACTIONS, MAX_STEPS, BabaIsAIGame, Rule, RuleSet, parse_rules, win_reward
 from .env import BabaIsAIEnv
-from .expert import DEFAULT_MAX_NODES, BabaIsAIHindsightReflector, SearchResult, explain_plan, lower_bound, plan, search
 from .levels import LEVEL_IDS, generate_level, level_config
 from .render import render_png
 from .text import instruction_text, observation_text
@@ -37,13 +36,6 @@ __all__ = [
     "level_config",
     "observation_text",
     "instruction_text",
-    "plan",
-    "search",
-    "lower_bound",
-    "explain_plan",
-    "SearchResult",
-    "DEFAULT_MAX_NODES",
-    "BabaIsAIHindsightReflector",
     "render_png",
 ]
 

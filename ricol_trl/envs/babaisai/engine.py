@@ -49,6 +49,7 @@ __all__ = [
     "parse_rules",
     "advance",
     "win_reward",
+    "SOLID",
 ]
 
 #: The five actions, in BALROG's index order (idle = 0, up = 1, right = 2, down = 3, left = 4).
@@ -89,7 +90,8 @@ NOUN_TO_OBJ = {_NOUN_CODE[n]: _OBJ_CODE[n] for n in NOUNS}
 PROP_CODE_TO_NAME = {c: p for p, c in _PROP_CODE.items()}
 OBJ_CODE_TO_NAME = {c: n for n, c in _OBJ_CODE.items()}
 #: Codes that are never entered whatever the rules say.
-_SOLID = frozenset(RULE_BLOCKS | {BORDER_CODE})
+#: Cell codes nothing can be pushed into: rule blocks and the border.
+SOLID = frozenset(RULE_BLOCKS | {BORDER_CODE})
 
 
 def win_reward(step: int, max_steps: int = MAX_STEPS) -> float:
@@ -207,7 +209,7 @@ def _move(cells: list[str], pos: int, delta: int, stop: frozenset, win: frozense
     if stack and stack[-1] in RULE_BLOCKS:
         _move(cells, fwd, delta, stop, win, touched)
         stack = cells[fwd]
-    if not stack or (stack[-1] not in _SOLID and stack[-1] not in stop):
+    if not stack or (stack[-1] not in SOLID and stack[-1] not in stop):
         new = fwd
     else:
         new = pos

@@ -1,4 +1,4 @@
-"""A planning expert for BabaIsAI and a scripted hindsight reflector built on it.
+"""A planning expert for BabaIsAI: shortest winning plans by search over game states.
 
 :func:`search` is a breadth-first search over game states -- the full grid contents, so the
 positions of every pushable block and every YOU object (and anything a NOUN IS NOUN rule stacked)
@@ -14,8 +14,8 @@ one-action-per-edge search, kept as a reference (all of them find plans of the s
 (BALROG would reset the level there), except that the step that wins counts even if it breaks the
 YOU rule.
 
-:class:`BabaIsAIHindsightReflector` plans from a recorded state and says in plain words whether the
-action taken there was on a shortest winning path and which action leads toward a win, and why.
+:class:`BabaIsAIExpert` remembers its searches per state, for the scripted reflector
+(:class:`ricol_trl.reflectors.BabaIsAIReflector`), which puts the plans into words.
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from .engine import ACTIONS, NOUN_TO_OBJ, OBJ_CODE_TO_NAME, RULE_BLOCKS, BabaIsAIGame, RuleSet, advance, parse_rules
-from .engine import _SOLID as _SOLID_CODES
+from ..envs.babaisai.engine import ACTIONS, NOUN_TO_OBJ, OBJ_CODE_TO_NAME, RULE_BLOCKS, SOLID, BabaIsAIGame, RuleSet, advance, parse_rules
 
 _RULE_CODES = RULE_BLOCKS
 
@@ -36,7 +35,8 @@ __all__ = [
     "plan",
     "lower_bound",
     "explain_plan",
-    "BabaIsAIHindsightReflector",
+    "BabaIsAIExpert",
+    "as_game",
 ]
 
 #: Default node budget (states expanded) of :func:`search`.
@@ -80,7 +80,8 @@ class SearchResult:
         return self.actions is not None
 
 
-def _as_game(state_or_game: Any) -> BabaIsAIGame:
+def as_game(state_or_game: Any) -> BabaIsAIGame:
+    """A game from a game, a :class:`~ricol_trl.envs.babaisai.BabaIsAIEnv` or a recorded ``info["state"]``."""
     if isinstance(state_or_game, BabaIsAIGame):
         return state_or_game
     game = getattr(state_or_game, "game", None)  # a BabaIsAIEnv
@@ -139,7 +140,7 @@ def search(
             than by cost alone (uniform-cost search); both are optimal, the bound prunes the
             hardest two-room levels by one to two orders of magnitude.
     """
-    game = _as_game(state_or_game)
+    game = as_game(state_or_game)
     if max_depth is None:
         max_depth = game.max_steps - game.step_count
     if method == "bfs":
@@ -523,7 +524,7 @@ def _expand(
     mover_wins = mover in win
     below = first[:-1]
     returns_to_win = bool(below) and below[-1] in win
-    blocked = _SOLID_CODES | stop
+    blocked = SOLID | stop
     dist = [-1] * len(cells)
     paths = [""] * len(cells)
     dist[start] = 0
@@ -629,7 +630,7 @@ def _win_target(game: BabaIsAIGame, action: str) -> str:
 def explain_plan(state_or_game: Any, actions: Sequence[str]) -> str:
     """Describe what a winning plan does, in words: the rules it makes and breaks, and what it
     reaches, e.g. ``"moving left reaches the door, which is WIN"``."""
-    game = _as_game(state_or_game).copy()
+    game = as_game(state_or_game).copy()
     if not actions:
         return "no move is needed"
     first = actions[0]
@@ -653,17 +654,15 @@ def explain_plan(state_or_game: Any, actions: Sequence[str]) -> str:
     return text + f" and finally reaches {target}"
 
 
-class BabaIsAIHindsightReflector:
-    """Scripted hindsight feedback for BabaIsAI: plans from a recorded state with :func:`search`.
+class BabaIsAIExpert:
+    """The planner a reflector asks: :func:`search` from recorded states, with every optimal first
+    action, remembered per state.
 
     Args:
         max_nodes: node budget per state (smaller than :data:`DEFAULT_MAX_NODES`: a reflector
             plans from every visited state; past the budget it falls back on the best winning
             route found, which is not proven shortest).
         cache_size: how many planned states to remember (trajectories revisit states).
-
-    The per-state method :meth:`feedback_for_state` is the building block; the batched reflector
-    protocol can call it for every step of every trajectory (see :meth:`feedback_for_trajectory`).
     """
 
     def __init__(self, max_nodes: int = 100_000, cache_size: int = 4096):
@@ -673,7 +672,7 @@ class BabaIsAIHindsightReflector:
 
     def search(self, state: Any) -> SearchResult:
         """The (cached) search result for a state, with every optimal first action."""
-        game = _as_game(state)
+        game = as_game(state)
         key = (game.key(), game.step_count, game.max_steps)
         if key in self._cache:
             self._cache.move_to_end(key)
@@ -683,56 +682,3 @@ class BabaIsAIHindsightReflector:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return result
-
-    def feedback_for_state(self, state: Any, action_taken: str) -> str | None:
-        """Feedback on playing ``action_taken`` at ``state`` (the ``info["state"]`` the action was
-        chosen from), or ``None`` when the planner finds no win from there within its budget.
-
-        Says whether the action was on a shortest winning path and, if not, which action leads
-        toward a win and why (the rules the plan makes or breaks and the WIN object it reaches).
-        When the budget only yielded a winning route not proven shortest, the feedback is based
-        on that route and says so.
-        """
-        game = _as_game(state)
-        result = self.search(game)
-        taken = str(action_taken).strip().lower()
-        if result.actions is None:
-            route = result.unproven_actions
-            if route is None:
-                return None
-            why = explain_plan(game, route).replace("the shortest win", "a winning route")
-            if taken == route[0]:
-                return f"Good move: '{taken}' starts a winning route ({len(route)} steps from here): {why}."
-            return f"'{route[0]}' leads toward a win: {why}."
-        best = result.actions[0]
-        steps = len(result.actions)
-        why = explain_plan(game, result.actions)
-        if taken in result.first_actions:
-            own = result.actions if taken == best else None
-            if own is None:
-                child = game.copy()
-                child.step(taken)
-                rest = search(child, max_nodes=self.max_nodes, max_depth=steps - 1).actions
-                own = [taken] + rest if rest is not None else None
-            detail = explain_plan(game, own) if own is not None else why
-            return f"Good move: '{taken}' is on a shortest path to a win ({steps} steps from here): {detail}."
-        if taken not in ACTIONS:
-            reason = f"'{taken}' is not a valid action, so nothing moved"
-        elif taken == "idle":
-            reason = "'idle' wastes a step: nothing moves"
-        else:
-            child = game.copy()
-            child.step(taken)
-            if child.reference_position() is None:
-                reason = f"'{taken}' breaks the rule that makes you YOU, which restarts the level"
-            elif child.key() == game.key():
-                reason = f"'{taken}' is blocked here: nothing moves"
-            else:
-                reason = f"'{taken}' is not on a shortest path to a win"
-        others = [a for a in result.first_actions if a != best]
-        also = " (so would " + " or ".join(f"'{a}'" for a in others) + ")" if others else ""
-        return f"{reason}. Instead, '{best}' leads toward a win{also}: {why}."
-
-    def feedback_for_trajectory(self, states: Sequence[Any], actions: Sequence[str]) -> list[str | None]:
-        """:meth:`feedback_for_state` for each (state, action) pair of one trajectory."""
-        return [self.feedback_for_state(s, a) for s, a in zip(states, actions)]
