@@ -32,6 +32,7 @@ its size; ``--serve`` then serves it on 127.0.0.1 (docs/viewer.md).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -84,6 +85,10 @@ def _add_view_arguments(parser: argparse.ArgumentParser) -> None:
                              "SmolLM2's; 'none': indices)")
     parser.add_argument("--serve", action="store_true", help="then serve the page on 127.0.0.1 until Ctrl-C")
     parser.add_argument("--port", type=int, default=8000, help="port of --serve (default 8000; 0: any free port)")
+
+
+#: The arguments of each argparse subcommand (``train`` has its own parser, :func:`train_parser`).
+_COMMAND_ARGUMENTS = {"eval": _add_eval_arguments, "view": _add_view_arguments}
 
 
 def run_view(args: argparse.Namespace) -> int:
@@ -155,16 +160,23 @@ def train_parser():
     return HfArgumentParser((TrainScriptArguments, RICOLConfig), prog="ricol-trl train")
 
 
-def _yaml_to_argv(path: str, known: set[str]) -> list[str]:
+def _read_config(path: str, known: set[str], command: str) -> dict:
+    """The options of a ``--config`` YAML file (a mapping of option names to values); exits with a
+    one-line message for a file that is not a mapping or names an option ``known`` lacks."""
     import yaml
 
     with open(path) as handle:
         values = yaml.safe_load(handle) or {}
     if not isinstance(values, dict):
-        raise SystemExit(f"ricol-trl train: {path} must hold a mapping of option names to values")
+        raise SystemExit(f"ricol-trl {command}: {path} must hold a mapping of option names to values")
     unknown = sorted(k for k in values if k.replace("-", "_") not in known)
     if unknown:
-        raise SystemExit(f"ricol-trl train: unknown option(s) in {path}: {', '.join(unknown)}")
+        raise SystemExit(f"ricol-trl {command}: unknown option(s) in {path}: {', '.join(unknown)}")
+    return {k.replace("-", "_"): v for k, v in values.items()}
+
+
+def _yaml_to_argv(path: str, known: set[str]) -> list[str]:
+    values = _read_config(path, known, "train")
     argv = []
     for key, value in values.items():
         if value is None:
@@ -207,7 +219,7 @@ def _train_argv(parser, argv: Sequence[str]) -> list[str]:
         at = argv.index("--config")
         if at + 1 >= len(argv):
             raise SystemExit("ricol-trl train: --config needs a file")
-        known = {action.dest for action in parser._actions}
+        known = {f.name for dataclass_type in parser.dataclass_types for f in dataclasses.fields(dataclass_type)}
         argv = _yaml_to_argv(argv[at + 1], known) + argv[:at] + argv[at + 2 :]
     return argv
 
@@ -275,7 +287,7 @@ def run_train(argv: Sequence[str]) -> dict:
         from .trajectories import load_trajectories
 
         train_dataset = load_trajectories(script.train_dataset)
-    from .models import load_model
+    from .models import DEFAULT_MODEL_NAME, load_model
 
     model, tokenizer = load_model(None if script.model == "default" else script.model)
     if script.reflector == "self" and reflector is None and config.advantage_estimator == "ricl":
@@ -284,7 +296,7 @@ def run_train(argv: Sequence[str]) -> dict:
         reflector = HFReflector(model, tokenizer)
     trainer = RICOLTrainer(model, args=config, env=envs if len(envs) > 1 else envs[0], reflector=reflector,
                            train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config)
-    trainer.model_id = "HuggingFaceTB/SmolLM2-135M-Instruct" if script.model == "default" else script.model
+    trainer.model_id = DEFAULT_MODEL_NAME if script.model == "default" else script.model
     figures: dict = {"output_dir": config.output_dir}
     started = time.perf_counter()
     if script.evaluate_before and config.eval_episodes:
@@ -308,22 +320,18 @@ def run_train(argv: Sequence[str]) -> dict:
 
 
 def _apply_config(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Namespace:
+    """Parse ``argv``; with ``--config``, parse it again with the file's options as the defaults (flags
+    given on the command line override them)."""
     args = parser.parse_args(argv)
-    if getattr(args, "config", None):
-        import yaml
-
-        with open(args.config) as handle:
-            values = yaml.safe_load(handle) or {}
-        if not isinstance(values, dict):
-            parser.error(f"{args.config} must hold a mapping of option names to values")
-        subparser = parser._subparsers._group_actions[0].choices[args.command]
-        known = {action.dest for action in subparser._actions}
-        unknown = sorted(set(k.replace("-", "_") for k in values) - known)
-        if unknown:
-            parser.error(f"unknown option(s) in {args.config}: {', '.join(unknown)}")
-        subparser.set_defaults(**{k.replace("-", "_"): v for k, v in values.items()})
-        args = parser.parse_args(argv)
-    return args
+    if not getattr(args, "config", None):
+        return args
+    values = _read_config(args.config, set(vars(args)) - {"command"}, args.command)
+    command = argparse.ArgumentParser(prog=f"ricol-trl {args.command}")
+    _COMMAND_ARGUMENTS[args.command](command)
+    command.set_defaults(**values)
+    result = command.parse_args(list(argv)[1:])
+    result.command = args.command
+    return result
 
 
 def load_adapter(model, tokenizer, adapter: str):

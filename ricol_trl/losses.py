@@ -42,12 +42,13 @@ from typing import Sequence
 import torch
 
 from .scoring import (
-    cache_argument,
-    output_cache,
     attention_mask_for,
+    cache_argument,
     common_prefix_length,
     expanded_cache,
+    output_cache,
     pack_continuations,
+    token_logprobs,
 )
 
 __all__ = [
@@ -137,8 +138,7 @@ def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_id
     rows = [b for b, per_state in enumerate(predictors) for preds in per_state for _ in preds]
     cols = [column[p] for per_state in predictors for preds in per_state for p in preds]
     flat_targets = torch.tensor([t for per_state in targets for c in per_state for t in c], device=device)
-    token_lp = torch.log_softmax(logits[rows, cols].float() / temperature, dim=-1)
-    token_lp = token_lp.gather(-1, flat_targets[:, None]).squeeze(-1)
+    token_lp = token_logprobs(logits[rows, cols].float() / temperature, flat_targets)
     width = max(len(a) for a in action_ids)
     # sum each action's token log-probs: scatter-add into [B * K_max] slots
     slot = torch.tensor([b * width + k for b, per_state in enumerate(targets) for k, c in enumerate(per_state) for _ in c],
@@ -243,7 +243,7 @@ def self_distill_loss(
         is_clip: clip of the importance ratio (``None``: no correction).
     """
     helpers = _sdpo_helpers()
-    token_logp = torch.log_softmax(logits, dim=-1).gather(-1, targets[..., None]).squeeze(-1)
+    token_logp = token_logprobs(logits, targets)
     teacher = teacher.to(logits.dtype)
     if mode == "sampled_token":
         if alpha != 1.0:

@@ -39,7 +39,7 @@ import torch
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
     "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
-    "cache_argument", "output_cache",
+    "cache_argument", "output_cache", "token_logprobs",
     "uniform_logprobs",
 ]
 
@@ -74,6 +74,16 @@ class ActionScores:
     def probs(self) -> torch.Tensor:
         """``[B, K]`` probabilities over each action set."""
         return self.logprobs.exp()
+
+
+def token_logprobs(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """``log softmax(logits)[..., target]``: the log-probability of each target token, ``logits
+    [..., V]`` and ``targets [...]`` (the log-softmax-and-gather of every scoring path and loss).
+
+    TRL's ``selective_log_softmax`` computes the same; importing ``trl.trainer.utils`` costs a
+    ``ricol-trl`` process more than twice its start-up time on a 2-core CPU, so this one line is
+    kept here."""
+    return torch.log_softmax(logits, dim=-1).gather(-1, targets[..., None]).squeeze(-1)
 
 
 def unusable_scores(logprobs: torch.Tensor) -> bool:
@@ -448,7 +458,7 @@ class ActionScorer:
     def _gather_logprobs(self, logits, targets, return_logits):
         """Split per-position logits into (per-action token log-probs, optional logits)."""
         scaled = logits.float() / self.temperature
-        logprobs = torch.log_softmax(scaled, dim=-1).gather(-1, targets[:, None]).squeeze(-1).cpu()
+        logprobs = token_logprobs(scaled, targets).cpu()
         return logprobs, (scaled.cpu() if return_logits else None)
 
     def _score_naive(self, prompt_ids, completions, return_logits):
@@ -628,7 +638,7 @@ class ActionScorer:
             logits = logits_all[rows_index, cols_index]
         flat_targets = torch.tensor([t for row in targets for c in row for t in c], device=logits.device)
         scaled = logits.float() / self.temperature
-        token_lp = torch.log_softmax(scaled, dim=-1).gather(-1, flat_targets[:, None]).squeeze(-1).cpu()
+        token_lp = token_logprobs(scaled, flat_targets).cpu()
         out_lp, out_lg, offset = [], [], 0
         for b in range(batch):
             lp_row, lg_row = [], []

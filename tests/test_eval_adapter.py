@@ -60,3 +60,16 @@ def test_eval_flags_training_seeds_and_refuses_a_folder_without_an_adapter(train
     with pytest.raises(SystemExit, match="holds no adapter_config.json"):
         main(["eval", "--model", "tiny", "--adapter", str(tmp_path), "--env", "keydoor", "--episodes", "1",
               "--num-envs", "1", "--no-progress", "--output-dir", str(tmp_path / "eval2")])
+
+
+def test_eval_reads_a_config_file_and_flags_override_it(tmp_path, capsys):
+    config = tmp_path / "eval.yaml"
+    config.write_text("model: tiny\nenv: keydoor\nepisodes: 3\nnum_envs: 3\nmax-episode-steps: 2\nno_progress: true\n"
+                      f"output_dir: {tmp_path / 'from_file'}\n")
+    assert main(["eval", "--config", str(config), "--episodes", "2", "--policy", "random"]) == 0
+    summary = json.loads((tmp_path / "from_file" / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["envs"] == ["keydoor"]   # the flag beat the file's 3
+    assert summary["mean_length"] <= 2 and summary["policy"] == "random"   # the file's step cap, the flag's policy
+    config.write_text("model: tiny\nepisodez: 3\n")
+    with pytest.raises(SystemExit, match="unknown option.*episodez"):
+        main(["eval", "--config", str(config)])

@@ -371,6 +371,8 @@ def test_save_reload_and_apply_the_adapter(tmp_path):
     trainer.create_model_card()
     card = (tmp_path / "out/README.md").read_text()
     assert "- ricol" in card and "- trl" in card and "Retrospective In-Context Learning" in card
+    # the paper by its arXiv id and authors; no link to a repository that does not exist
+    assert "arxiv.org/abs/2602.17497" in card and "Chen, Wen-Tse" in card and "github.com" not in card
     n, rate = int(metrics["eval_after_episodes"]), metrics["eval_after_success_rate"]
     assert f"- after training: success {rate:.1%} (95 % interval " in card and f"on {n} episodes" in card
     assert "![learning curve](learning_curve.png)" in card and (tmp_path / "out/learning_curve.png").exists()

@@ -44,7 +44,7 @@ from minigrid.envs.babyai.core.verifier import (
     SeqInstr,
 )
 
-from .base import TextEnv, invalid_action_notice, resolve_action
+from .base import TextEnv, invalid_action_notice, resolve_action, steps_text
 from .gym_registration import register_gymnasium
 
 __all__ = [
@@ -103,9 +103,6 @@ _SILENT = io.StringIO  # a sink for minigrid's print() calls during level sampli
 # ---------------------------------------------------------------------------------------------
 
 
-def _steps(n: int) -> str:
-    return f"{n} step" if n == 1 else f"{n} steps"
-
 
 def _carried_name(carrying: Any) -> tuple[str, str] | None:
     if carrying is None:
@@ -162,7 +159,7 @@ def describe(image: Any, carrying: Sequence[str] | Any | None = None) -> str:
             if kind in (_UNSEEN, _EMPTY):
                 continue
             if kind == _WALL:
-                lines.append(f"a wall {_steps(abs(x - ax) + (ay - y))} {direction}")
+                lines.append(f"a wall {steps_text(abs(x - ax) + (ay - y))} {direction}")
             break
 
     # Every other visible object, x ascending then y ascending.
@@ -179,11 +176,11 @@ def describe(image: Any, carrying: Sequence[str] | Any | None = None) -> str:
             dx, dy = x - ax, ay - y
             side = "left" if dx < 0 else "right"
             if dx == 0:
-                where = f"{_steps(dy)} forward"
+                where = f"{steps_text(dy)} forward"
             elif dy == 0:
-                where = f"{_steps(abs(dx))} {side}"
+                where = f"{steps_text(abs(dx))} {side}"
             else:
-                where = f"{_steps(abs(dx))} {side} and {_steps(dy)} forward"
+                where = f"{steps_text(abs(dx))} {side} and {steps_text(dy)} forward"
             lines.append(f"a {name} {where}")
 
     return "\n".join(lines)

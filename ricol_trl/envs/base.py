@@ -28,7 +28,8 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-__all__ = ["TextEnv", "GymnasiumTextEnv", "is_text_env", "parse_action", "resolve_action", "validate_action_set", "invalid_action_notice"]
+__all__ = ["TextEnv", "GymnasiumTextEnv", "is_text_env", "parse_action", "resolve_action", "validate_action_set", "invalid_action_notice",
+           "steps_text"]
 
 
 class TextEnv:
@@ -144,6 +145,11 @@ class GymnasiumTextEnv(TextEnv):
 
     def close(self) -> None:
         self.env.close()
+
+
+def steps_text(n: int) -> str:
+    """``"1 step"``, ``"3 steps"``: a count of steps in the observation and feedback texts."""
+    return f"{n} step" if n == 1 else f"{n} steps"
 
 
 def invalid_action_notice(action: str, played: str) -> str:

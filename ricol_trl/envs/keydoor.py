@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import TextEnv, invalid_action_notice, resolve_action
+from .base import TextEnv, invalid_action_notice, resolve_action, steps_text
 
 __all__ = [
     "ENV_IDS",
@@ -184,9 +184,6 @@ def resolve_start(start: Any, length: int) -> int | str:
     return int(start)
 
 
-def _steps(n: int) -> str:
-    return f"{n} step" if n == 1 else f"{n} steps"
-
 
 # ----------------------------------------------------------------------------------------------
 # The text environment
@@ -290,8 +287,8 @@ class KeyDoorEnv(TextEnv):
             if self.pos == 0:
                 parts.append("The key is here.")
             else:
-                parts.append(f"The key is {_steps(self.pos)} to your left.")
-        parts.append(f"The door is {_steps(self.length - 1 - self.pos)} to your right.")
+                parts.append(f"The key is {steps_text(self.pos)} to your left.")
+        parts.append(f"The door is {steps_text(self.length - 1 - self.pos)} to your right.")
         return " ".join(parts)
 
     # -- protocol -------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
+from ..envs.base import steps_text
 from ..experts.babyai import (
     BABYAI_ACTIONS, BOX, CARRIABLE, COLOR_NAMES, DOOR, DROP, DX, DY, EMPTY, FORWARD, KEY, LEFT, LOCKED, OBJECT_NAMES,
     OPEN, PICKUP, RIGHT, TOGGLE, BabyAIPlan, BabyAIWorld, ObjectDesc, cell_noun, in_view, plan_babyai,
@@ -35,9 +36,6 @@ SEARCH_ACTION = "turn left"
 #: Which optimal action is recommended when several are (and the one taken is not among them).
 PREFERENCE = ("pick up", "toggle", "drop", "go forward", "turn left", "turn right")
 
-
-def _steps(n: int) -> str:
-    return f"{n} step" if n == 1 else f"{n} steps"
 
 
 def _focus_in_view(world: "BabyAIWorld", state: dict[str, Any]) -> bool:
@@ -78,11 +76,11 @@ def _where(forward: int, right: int) -> str:
         return "right in front of you"
     parts = []
     if right:
-        parts.append(f"{_steps(abs(right))} {'right' if right > 0 else 'left'}")
+        parts.append(f"{steps_text(abs(right))} {'right' if right > 0 else 'left'}")
     if forward > 0:
-        parts.append(f"{_steps(forward)} forward")
+        parts.append(f"{steps_text(forward)} forward")
     elif forward < 0:
-        parts.append(f"{_steps(-forward)} behind you")
+        parts.append(f"{steps_text(-forward)} behind you")
     return " and ".join(parts) if parts else "where you stand"
 
 

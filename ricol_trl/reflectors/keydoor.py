@@ -6,6 +6,7 @@ import json
 import re
 from typing import Any
 
+from ..envs.base import steps_text
 from .base import HindsightView, Reflection, ScriptedReflector, action_of
 from .babyai import STYLES
 
@@ -13,9 +14,6 @@ __all__ = ["KeyDoorHindsightReflector"]
 
 _CELLS = re.compile(r"cell \d+ of (\d+)")
 
-
-def _steps(n: int) -> str:
-    return f"{n} step" if n == 1 else f"{n} steps"
 
 
 class KeyDoorHindsightReflector(ScriptedReflector):
@@ -105,11 +103,11 @@ class KeyDoorHindsightReflector(ScriptedReflector):
                 return "brings you closer to the left end"
             if pos == 1 and not pickup:
                 return "picks up the key"
-            return f"brings you one step closer to the key ({_steps(pos)} to your left)"
+            return f"brings you one step closer to the key ({steps_text(pos)} to your left)"
         if action == "go right":
             if door == 1 and has_key:
                 return "opens the door with the key"
-            where = f" ({_steps(door)} to your right)" if door is not None else ""
+            where = f" ({steps_text(door)} to your right)" if door is not None else ""
             return f"brings you one step closer to the door{where}"
         if action == "pick up":
             return "picks up the key"
@@ -118,14 +116,14 @@ class KeyDoorHindsightReflector(ScriptedReflector):
     def _where(self, action: str, state: dict[str, Any], length: int | None) -> str:
         pos, has_key = int(state["pos"]), bool(state["has_key"])
         door = None if length is None else length - 1 - pos
-        door_where = f"the door is {_steps(door)} to your right" if door is not None else "the door is to your right"
+        door_where = f"the door is {steps_text(door)} to your right" if door is not None else "the door is to your right"
         if action == "go right":
             return f"{door_where} and you carry its key" if has_key else door_where
         if action == "pick up":
             return "the key is here, in your cell"
         if has_key:
             return "the left end is to your left"
-        return f"the key, which you do not have yet, is {_steps(pos)} to your left"
+        return f"the key, which you do not have yet, is {steps_text(pos)} to your left"
 
     def _reason(self, taken: str, state: dict[str, Any], length: int | None) -> str:
         pos, has_key = int(state["pos"]), bool(state["has_key"])

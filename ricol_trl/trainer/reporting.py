@@ -9,14 +9,18 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["PAPER_TITLE", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines"]
+__all__ = ["PAPER_TITLE", "PAPER_ARXIV_ID", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines"]
 
 PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
+PAPER_ARXIV_ID = "2602.17497"
 CITATION = """@inproceedings{chen2025ricol,
-  title     = {Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models},
-  author    = {Chen and others},
-  booktitle = {Advances in Neural Information Processing Systems (NeurIPS)},
-  year      = {2025}
+  title         = {Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models},
+  author        = {Chen, Wen-Tse and Chen, Jiayu and Tajwar, Fahim and Zhu, Hao and Duan, Xintong and
+                   Salakhutdinov, Ruslan and Schneider, Jeff},
+  booktitle     = {Advances in Neural Information Processing Systems (NeurIPS)},
+  year          = {2025},
+  eprint        = {2602.17497},
+  archivePrefix = {arXiv}
 }"""
 
 
@@ -91,8 +95,8 @@ def model_card(*, name: str, library: str, base_model: str | None, tags: list[st
     lines += ["tags:"] + [f"- {t}" for t in tags] + ["---", "",
               f"# {name}", "",
               f"An agent for **{env_name}** trained from `{base_model or 'a custom model'}` with "
-              f"RICOL ([ricol-trl](https://github.com/ricol-trl/ricol-trl), on TRL), the method of "
-              f"*{PAPER_TITLE}* (Chen et al., NeurIPS 2025): a reflector writes hindsight feedback for every "
+              f"RICOL (the `ricol-trl` library, on TRL), the method of "
+              f"*{PAPER_TITLE}* (Chen et al., NeurIPS 2025, [arXiv:{PAPER_ARXIV_ID}](https://arxiv.org/abs/{PAPER_ARXIV_ID})): a reflector writes hindsight feedback for every "
               "step, the log-ratio of the policy with and without that feedback in its prompt is the advantage, "
               "and an advantage-weighted update distils the improvement into the weights.", "",
               "## Training", "",

@@ -55,7 +55,7 @@ from ..models import CHATML_TEMPLATE, load_model, preferred_precision
 from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
-from ..scoring import ActionScorer, encode_prompt
+from ..scoring import ActionScorer, encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, summarize, validate_trajectories
 from . import reporting, storage
@@ -826,7 +826,7 @@ class RICOLTrainer(Trainer):
             if self.args.loss_type == "self_distill":
                 loss = self._distillation_loss(rows, logits, targets, mask)
             else:
-                token_logp = torch.log_softmax(logits, dim=-1).gather(-1, targets[..., None]).squeeze(-1)
+                token_logp = token_logprobs(logits, targets)
                 loss = token_awr_loss(token_logp, _padded([r["weights"] for r in rows], token_logp), mask)
             if self.args.kl_coef > 0:
                 with reference_model(model) as reference:

@@ -65,7 +65,7 @@ def rules_text(game: BabaIsAIGame) -> str:
     return "\n".join(f"{noun} is {prop}" for noun, prop in game.ruleset.property_rules())
 
 
-def _steps(value: int) -> str:
+def _step_word(value: int) -> str:
     return "steps" if value > 1 else "step"  # signed on purpose: BALROG's quirk
 
 
@@ -73,14 +73,14 @@ def describe_offset(name: str, dx: int, dy: int) -> str:
     """One object line: ``name`` and its offset from the reference point (``""`` at (0, 0))."""
     x_part = ""
     if dx > 0:
-        x_part = f"{dx} {_steps(dx)} to the right"
+        x_part = f"{dx} {_step_word(dx)} to the right"
     elif dx < 0:
-        x_part = f"{-dx} {_steps(dx)} to the left"
+        x_part = f"{-dx} {_step_word(dx)} to the left"
     y_part = ""
     if dy > 0:
-        y_part = f"{dy} {_steps(dy)} down"
+        y_part = f"{dy} {_step_word(dy)} down"
     elif dy < 0:
-        y_part = f"{-dy} {_steps(dy)} up"
+        y_part = f"{-dy} {_step_word(dy)} up"
     if x_part and y_part:
         return f"{name} {x_part} and {y_part}"
     if x_part:
