@@ -28,6 +28,7 @@ import datasets
 import pytest
 import torch
 from fake_openai import FakeOpenAI, refused_url
+from launch import launch_two_processes
 from test_rollout import _FlakyKeyDoor
 from test_trainer import config, lora, trainer_for
 
@@ -494,33 +495,9 @@ def test_sigkill_at_a_random_moment_then_resume(tmp_path, attempt, uninterrupted
 
 
 # ============================================================================ multi-process faults
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _launch(folder: Path, *args: str, timeout: float = 400) -> tuple[subprocess.CompletedProcess, float]:
-    """The worker as a 2-process ``accelerate launch`` run (DDP over gloo on the CPU); the
-    result and its seconds."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
-               "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
-               "--main_process_port", str(_free_port()), str(WORKER), str(folder), *args]
-    started = time.monotonic()
-    # a session of its own: past the timeout every process of the launch is killed, none left behind
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                               cwd=str(ROOT), start_new_session=True)
-    try:
-        stdout, stderr = process.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        process.communicate()
-        raise
-    result = subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
-    return result, time.monotonic() - started
+    """The worker as a 2-process ``accelerate launch`` run; the result and its seconds."""
+    return launch_two_processes(WORKER, str(folder), *args, timeout=timeout)
 
 
 RANK_SHARDS = [f"iteration-000{i}-rank{r}" for i in range(3) for r in range(2)]

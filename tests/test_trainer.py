@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import datasets
 import pytest
 import torch
 from peft import LoraConfig, PeftModel
+from launch import launch_two_processes
 from transformers import TrainerCallback
 
 from ricol_trl import RICOLConfig, RICOLTrainer
@@ -538,14 +537,7 @@ with open({str(tmp_path / 'ddp')!r} + f"/rank{{args.process_index}}.json", "w") 
     json.dump({{"world": args.world_size, "eval": metrics, "lora": lora,
                "records": [json.load(open(p)) for p in sorted(__import__('glob').glob({str(tmp_path / 'ddp')!r} + f"/trajectories/*-rank{{args.process_index}}/metrics.json"))]}}, f)
 """)
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    result = subprocess.run(
-        # accelerate's --cpu launches one process; --multi_gpu starts torchrun, and use_cpu=True makes
-        # the Trainer run DDP over gloo on the CPU
-        [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-         "--mixed_precision", "no", "--dynamo_backend", "no", str(script)],
-        capture_output=True, text=True, env=env, timeout=600,
-    )
+    result, _ = launch_two_processes(script)
     assert result.returncode == 0, result.stderr[-3000:]
     ranks = [json.loads((tmp_path / f"ddp/rank{r}.json").read_text()) for r in (0, 1)]
     assert all(r["world"] == 2 for r in ranks)
