@@ -44,7 +44,7 @@ from minigrid.envs.babyai.core.verifier import (
     SeqInstr,
 )
 
-from .base import TextEnv, invalid_action_notice, resolve_action, steps_text
+from .base import TextEnv, steps_text
 from .gym_registration import register_gymnasium
 
 __all__ = [
@@ -532,17 +532,13 @@ class BabyAITextEnv(TextEnv):
         self._success = False
         return self._text(obs), self._info(None, True)
 
-    def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        """Play ``action`` (text); unparseable text plays ``go forward`` and says so."""
-        index, valid = resolve_action(action, self.actions, self.fallback_action)
+    def play(self, index: int) -> tuple[str, float, bool, bool, dict[str, Any]]:
+        """Play ``actions[index]`` (text naming no action plays ``go forward``, see :meth:`TextEnv.step`)."""
         with contextlib.redirect_stdout(_SILENT()):
             obs, reward, terminated, truncated, _ = self._level.step(index)
         self._success = bool(terminated and reward > 0)
-        text = self._text(obs)
-        if not valid:
-            text = invalid_action_notice(str(action), self.actions[index]) + "\n" + text
         reward = float(reward) if self._success else 0.0
-        return text, reward, bool(terminated), bool(truncated), self._info(self.actions[index], valid)
+        return self._text(obs), reward, bool(terminated), bool(truncated), self._info(self.actions[index], True)
 
     def close(self) -> None:
         """Close the minigrid environment."""

@@ -35,8 +35,11 @@ __all__ = ["TextEnv", "GymnasiumTextEnv", "is_text_env", "parse_action", "resolv
 class TextEnv:
     """Base class for text environments (see the module docstring for the protocol).
 
-    Subclasses implement :meth:`reset` and :meth:`step` and set :attr:`mission`, :attr:`actions`
-    and :attr:`instruction`. ``env_id`` names the environment in datasets and logs.
+    Subclasses implement :meth:`reset` and :meth:`play` (one action of the finite set, by index)
+    and set :attr:`mission`, :attr:`actions` and :attr:`instruction`; :meth:`step` turns the
+    agent's text into that index, the same way for every environment. A free-text game
+    (``actions = None``) implements :meth:`step` itself. ``env_id`` names the environment in
+    datasets and logs.
     """
 
     env_id: str = "text-env"
@@ -65,7 +68,25 @@ class TextEnv:
         raise NotImplementedError
 
     def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        """Play ``action`` (text); return observation, reward, terminated, truncated, info."""
+        """Play ``action`` (text); return observation, reward, terminated, truncated, info.
+
+        The text plays the action it names (:func:`parse_action`). Text naming none plays
+        :attr:`fallback_action`, the next observation starts with a notice naming the action
+        played instead, and ``info["valid_action"]`` is ``False``; without a fallback it raises
+        ``ValueError``. ``info["action_played"]`` is the action played.
+        """
+        if self.actions is None:
+            raise NotImplementedError(f"{type(self).__name__} has no finite action set: it implements step itself")
+        index, valid = resolve_action(action, self.actions, self.fallback_action)
+        text, reward, terminated, truncated, info = self.play(index)
+        if not valid:
+            text = invalid_action_notice(action if isinstance(action, str) else repr(action), self.actions[index]) + "\n" + text
+        info = dict(info)
+        info.update(action_played=self.actions[index], valid_action=valid)
+        return text, reward, terminated, truncated, info
+
+    def play(self, index: int) -> tuple[str, float, bool, bool, dict[str, Any]]:
+        """Play ``actions[index]``; return observation, reward, terminated, truncated, info."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -133,15 +154,9 @@ class GymnasiumTextEnv(TextEnv):
             self.mission = self._mission(observation, self.env)
         return self._observation_to_text(observation, self.env), dict(info)
 
-    def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        index, valid = resolve_action(action, self.actions, self.fallback_action)
+    def play(self, index: int) -> tuple[str, float, bool, bool, dict[str, Any]]:
         observation, reward, terminated, truncated, info = self.env.step(index)
-        text = self._observation_to_text(observation, self.env)
-        if not valid:
-            text = invalid_action_notice(action, self.actions[index]) + "\n" + text
-        info = dict(info)
-        info.update(action_played=self.actions[index], valid_action=valid)
-        return text, float(reward), bool(terminated), bool(truncated), info
+        return self._observation_to_text(observation, self.env), float(reward), bool(terminated), bool(truncated), dict(info)
 
     def close(self) -> None:
         self.env.close()

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import TextEnv, invalid_action_notice, resolve_action, steps_text
+from .base import TextEnv, steps_text
 
 __all__ = [
     "ENV_IDS",
@@ -320,9 +320,8 @@ class KeyDoorEnv(TextEnv):
         self.success = False
         return self.describe(), self._info(None, True)
 
-    def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        """Play ``action`` (text); return observation, reward, terminated, truncated, info."""
-        index, valid = resolve_action(action, self.actions, self.fallback_action)
+    def play(self, index: int) -> tuple[str, float, bool, bool, dict[str, Any]]:
+        """Play ``actions[index]``; return observation, reward, terminated, truncated, info."""
         self.pos, self.has_key, success, event = transition(
             self.pos, self.has_key, index, length=self.length, pickup_action=self.pickup_action
         )
@@ -348,9 +347,7 @@ class KeyDoorEnv(TextEnv):
             if self.t >= self.max_steps:
                 truncated = True
                 text += " You are out of steps."
-        if not valid:
-            text = invalid_action_notice(action, self.actions[index]) + "\n" + text
-        return text, reward, terminated, truncated, self._info(self.actions[index], valid)
+        return text, reward, terminated, truncated, self._info(self.actions[index], True)
 
     def dynamics_kwargs(self) -> dict[str, Any]:
         """The keyword arguments that make :func:`ricol_trl.experts.keydoor.exact_values` & co.

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from ..base import TextEnv, invalid_action_notice, parse_action
+from ..base import TextEnv
 from .engine import ACTIONS, MAX_STEPS, BabaIsAIGame
 from .levels import LEVEL_IDS, generate_level
 from .text import ACTION_DESCRIPTIONS, instruction_text, observation_text, reset_observation_text
@@ -80,12 +80,8 @@ class BabaIsAIEnv(TextEnv):
             if game.reference_position() is not None:
                 return game
 
-    def step(self, action: str) -> tuple[str, float, bool, bool, dict[str, Any]]:
-        """Play ``action`` (text); return observation, reward, terminated, truncated, info."""
-        index = parse_action(action, self.actions)
-        valid = index is not None
-        if not valid:
-            index = self.actions.index(self.fallback_action)
+    def play(self, index: int) -> tuple[str, float, bool, bool, dict[str, Any]]:
+        """Play ``actions[index]``; return observation, reward, terminated, truncated, info."""
         played = self.actions[index]
         reward, done, won = self.game.step(index)
         self._episode_step += 1
@@ -98,13 +94,11 @@ class BabaIsAIEnv(TextEnv):
             extra = {"you_reset": True, "broken_state": broken.to_state()}
         else:
             text = observation_text(self.game)
-        if not valid:
-            text = invalid_action_notice(action if isinstance(action, str) else repr(action), played) + "\n" + text
         terminated = bool(won)
         truncated = bool(done and not won)
         if self.max_episode_steps is not None and self._episode_step >= self.max_episode_steps and not terminated:
             truncated = True
-        info = self._info(action_played=played, valid=valid, won=won)
+        info = self._info(action_played=played, valid=True, won=won)
         info.update(extra)
         return text, float(reward), terminated, truncated, info
 
