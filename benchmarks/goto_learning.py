@@ -184,24 +184,40 @@ def run_grpo(seed: int, args) -> dict:
     eval_seeds = [EVAL_SEED + i for i in range(args.eval_episodes)]
     rollout = make_rollout_func(args.env, prompts, max_episode_steps=args.max_steps, seed=seed, env_kwargs=env_kwargs)
     lengths: list[int] = []
+    successes: list[bool] = []
 
     def counted(batch_prompts, trainer):
         out = rollout(batch_prompts, trainer)
         lengths.extend(out["length"])
+        successes.extend(bool(s) for s in out["success"])
         return out
 
     points = []
 
+    def evaluate(model, done: int) -> dict:
+        played = play_conversations(model, tokenizer, args.env, eval_seeds, cap, greedy=True, env_kwargs=env_kwargs)
+        return {"iterations": done, "env_steps": float(sum(lengths)),
+                "success_rate": sum(e["success"] for e in played) / len(played),
+                "mean_return": sum(e["episode_return"] for e in played) / len(played),
+                "episodes": len(played), "mean_length": sum(e["length"] for e in played) / len(played)}
+
+    def adapter_is_zero(model) -> bool:
+        # LoRA starts with B = 0; while every B is still exactly 0 the policy is the untrained one
+        return all(float(p.detach().abs().max()) == 0.0 for n, p in model.named_parameters() if "lora_B" in n)
+
     class Evaluate(TrainerCallback):
+        def on_train_begin(self, cb_args, state, control, model=None, **kwargs):
+            # the conversation policy's own starting point (not the windowed prompts' untrained one)
+            points.append(evaluate(model, 0))
+
         def on_step_end(self, cb_args, state, control, model=None, **kwargs):
             done = state.global_step // steps_per_iteration
             if state.global_step % steps_per_iteration == 0 and (done % args.eval_every == 0 or done == args.iterations):
-                played = play_conversations(model, tokenizer, args.env, eval_seeds, cap, greedy=True,
-                                            env_kwargs=env_kwargs)
-                points.append({"iterations": done, "env_steps": float(sum(lengths)),
-                               "success_rate": sum(e["success"] for e in played) / len(played),
-                               "mean_return": sum(e["episode_return"] for e in played) / len(played),
-                               "episodes": len(played)})
+                if adapter_is_zero(model):
+                    # greedy play of an unchanged policy repeats the starting evaluation exactly
+                    points.append(dict(points[0], iterations=done, env_steps=float(sum(lengths)), unchanged=True))
+                else:
+                    points.append(evaluate(model, done))
 
     config = GRPOConfig(
         output_dir=os.path.join(args.workdir, f"grpo-seed{seed}"), num_generations=group,
@@ -218,6 +234,8 @@ def run_grpo(seed: int, args) -> dict:
     trainer.train()
     return {"method": "grpo", "seed": seed, "points": points,
             "train_mean_reward": [e["reward"] for e in trainer.state.log_history if "reward" in e],
+            "train_episodes": len(successes), "train_successes": sum(successes),
+            "adapter_changed": not adapter_is_zero(trainer.model),
             "seconds": time.perf_counter() - started}
 
 
@@ -256,8 +274,13 @@ def aggregate(base: dict, runs: list[dict], optimal: float | None = None, episod
         for r in mine:
             for p in r["points"]:
                 by_iteration.setdefault(p["iterations"], []).append(p)
-        curve = [{"iterations": 0, "env_steps": 0.0, "success_rate": base["success_rate"],
-                  "interval": wilson(base["success_rate"], base["episodes"]), "seeds": len(mine)}]
+        # a method that evaluates its own starting policy (GRPO's conversation) starts from it
+        start = by_iteration.pop(0, None)
+        start_rate = (sum(p["success_rate"] * p["episodes"] for p in start) / sum(p["episodes"] for p in start)
+                      if start else base["success_rate"])
+        start_n = sum(p["episodes"] for p in start) if start else base["episodes"]
+        curve = [{"iterations": 0, "env_steps": 0.0, "success_rate": start_rate,
+                  "interval": wilson(start_rate, start_n), "seeds": len(mine)}]
         for k in sorted(by_iteration):
             points = by_iteration[k]
             n = sum(p["episodes"] for p in points)

@@ -92,8 +92,16 @@ def test_goto_learning_runs_the_grpo_baseline_with_its_evaluation(tmp_path):
     bench = load_benchmark("goto_learning")
     summary = bench.main(smoke_argv(tmp_path, "grpo", episodes=4, agreement_states=0))
     run = summary["runs"][0]
-    assert run["method"] == "grpo" and [p["iterations"] for p in run["points"]] == [1]
-    assert run["points"][0]["episodes"] == 2 and run["points"][0]["env_steps"] > 0
+    # its own starting point (the conversation policy), then after the iteration
+    assert run["method"] == "grpo" and [p["iterations"] for p in run["points"]] == [0, 1]
+    start, after = run["points"]
+    assert start["episodes"] == after["episodes"] == 2 and start["env_steps"] == 0 and after["env_steps"] > 0
+    assert run["train_episodes"] == 4 and 0 <= run["train_successes"] <= 4
+    # an adapter still exactly zero is the untrained policy: its evaluation is the start's
+    assert after.get("unchanged", False) == (not run["adapter_changed"])
+    if not run["adapter_changed"]:
+        assert after["success_rate"] == start["success_rate"]
+    assert summary["methods"]["grpo"]["curve"][0]["success_rate"] == start["success_rate"]
 
 
 @pytest.mark.slow
