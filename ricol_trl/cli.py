@@ -54,7 +54,8 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="episodes to play (default 10)")
     parser.add_argument("--num-envs", type=int, default=10, help="environments played side by side (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (default 0)")
-    parser.add_argument("--history-window", type=int, default=2, help="past (observation, action) pairs in the prompt (default 2)")
+    parser.add_argument("--history-window", type=int, default=0,
+                        help="past (observation, action) pairs in the prompt (default 0, as RICOLConfig; give the training run's)")
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of acting greedily")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],

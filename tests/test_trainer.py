@@ -796,3 +796,18 @@ def test_reference_critic_tilts_the_policy_by_the_base_models_in_context_shift(t
             assert not torch.allclose(torch.tensor(rows["logprobs_base"]), policy, atol=1e-3)
     with pytest.raises(ValueError, match="loss_type='target'"):
         config(tmp_path, icl_scorer="reference", loss_type="token_awr")
+
+
+def test_the_default_critic_is_the_base_model_for_the_target_loss_on_adapters(tmp_path):
+    # icl_scorer="auto": the frozen base model where it can be one, the paper's pi_k elsewhere
+    assert RICOLConfig(output_dir=str(tmp_path)).icl_scorer == "auto"
+    assert trainer_for(tmp_path).icl_scorer == "reference"
+    assert trainer_for(tmp_path, loss_type="token_awr").icl_scorer == "policy"
+    assert trainer_for(tmp_path, icl_scorer="policy").icl_scorer == "policy"
+    model, tokenizer = make_tiny_model()
+    without_adapters = RICOLTrainer(model, args=config(tmp_path), env="keydoor", reflector=KeyDoorHindsightReflector(),
+                                    processing_class=tokenizer)
+    assert without_adapters.icl_scorer == "policy"
+    with pytest.raises(ValueError, match="icl_scorer='reference' needs adapters"):
+        RICOLTrainer(make_tiny_model()[0], args=config(tmp_path, icl_scorer="reference"), env="keydoor",
+                     reflector=KeyDoorHindsightReflector(), processing_class=tokenizer)

@@ -52,7 +52,9 @@ class RICOLConfig(TrainingArguments):
         updates_per_iteration (`int` or `None`, defaults to `None`): when set, exactly this many
             optimizer steps per iteration instead of ``epochs_per_iteration`` passes
             (micro-batches cycle through shuffled passes over the rows).
-        history_window (`int`, defaults to `2`): past (observation, action) pairs in the prompt.
+        history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt.
+            0 (the observation alone) is what learned on BabyAI with the default model: with past
+            steps in the prompt the model copies its own earlier actions (docs/trainer.md).
         rollout_temperature (`float`, defaults to `1.0`): sampling temperature over the action set
             while collecting; also the temperature of pi in the loss.
         max_episode_steps (`int` or `None`, defaults to `None`): optional cap on the length of the
@@ -75,17 +77,19 @@ class RICOLConfig(TrainingArguments):
             group advantages, Feng et al. 2025; each reset seed is played ``group_size`` times);
             the baselines use no reflector and need ``loss_type="token_awr"``.
         beta (`float`, defaults to `1.0`): the KL temperature beta of A = beta (rho + log Z).
-        alpha (`float`, defaults to `0.5`): the step alpha of pi* ∝ pi^(1-alpha) pi'^alpha =
+        alpha (`float`, defaults to `1.0`): the step alpha of pi* ∝ pi^(1-alpha) pi'^alpha =
             pi exp(alpha A / beta): 0 keeps pi, 1 copies pi', the paper's trust region is
             [0, 1]; above 1 the target moves further than pi' along the same advantage (a sharper
             target when the in-context shift is small).
-        icl_scorer (`str`, defaults to `"policy"`): which model measures the in-context shift.
+        icl_scorer (`str`, defaults to `"auto"`): which model measures the in-context shift.
             ``"policy"`` (the paper's RICL): pi and pi' are the current policy pi_k without and
             with feedback, and pi* ∝ pi_k^(1-alpha) pi'_k^alpha. ``"reference"``: the
             adapter-disabled base model is a frozen in-context critic: A = beta (rho + log Z) is
             measured with it, and pi* ∝ pi_k exp(alpha A / beta). For a small model whose reaction
             to feedback does not survive fine-tuning (SmolLM2-135M: after one update, feedback
             lowers the recommended action; docs/trainer.md, "What learns"). Needs adapters.
+            ``"auto"``: ``"reference"`` for ``loss_type="target"`` on adapters (what learned with
+            the default model), ``"policy"`` otherwise (the trainer's :attr:`icl_scorer`).
         num_feedback_samples (`int`, defaults to `1`): reflector samples per state; advantages
             are averaged over them.
         max_feedback_chars (`int`, defaults to `300`): the longest feedback inserted into a prompt,
@@ -195,9 +199,14 @@ class RICOLConfig(TrainingArguments):
     ``hub_token`` is never pickled (``training_args.bin`` in checkpoints holds ``None``); copies made
     with :mod:`copy` keep it.
 
-    Defaults changed from ``TrainingArguments``: ``learning_rate=1e-4`` (LoRA),
-    ``per_device_train_batch_size=4``, ``lr_scheduler_type="constant"``, ``logging_steps=1``,
+    Defaults changed from ``TrainingArguments``: ``learning_rate=1e-3`` (LoRA),
+    ``per_device_train_batch_size=8``, ``lr_scheduler_type="constant"``, ``logging_steps=1``,
     ``save_strategy="no"``, ``ddp_find_unused_parameters=False``.
+
+    The learning defaults (``history_window=0``, ``alpha=1``, ``icl_scorer="auto"``,
+    ``learning_rate=1e-3``, micro-batches of 8, one epoch per iteration) are the recipe measured to
+    learn BabyAI goto with the default model (docs/trainer.md, "What learns"); alpha, beta,
+    ``kl_coef``, the learning rate and the LoRA rank were not swept one by one.
     """
 
     num_iterations: int = field(default=4, metadata={"help": "Outer RICOL iterations."})
@@ -205,7 +214,7 @@ class RICOLConfig(TrainingArguments):
     num_envs: int = field(default=8, metadata={"help": "Environments played side by side per process."})
     epochs_per_iteration: int = field(default=1, metadata={"help": "Passes over all of an iteration's rows."})
     updates_per_iteration: int | None = field(default=None, metadata={"help": "Fixed optimizer steps per iteration (None: epochs over all rows)."})
-    history_window: int = field(default=2, metadata={"help": "Past (observation, action) pairs in the prompt."})
+    history_window: int = field(default=0, metadata={"help": "Past (observation, action) pairs in the prompt."})
     rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
     rollout_seed: int = field(default=0, metadata={"help": "Base reset seed of the training episodes."})
@@ -213,8 +222,8 @@ class RICOLConfig(TrainingArguments):
     max_env_failures: int = field(default=10, metadata={"help": "Environment exceptions tolerated per rollout."})
     advantage_estimator: str = field(default="ricl", metadata={"help": f"One of {ADVANTAGE_ESTIMATORS}."})
     beta: float = field(default=1.0, metadata={"help": "KL temperature beta (> 0)."})
-    alpha: float = field(default=0.5, metadata={"help": "Step alpha >= 0 of pi* (trust region [0, 1]; > 1 extrapolates)."})
-    icl_scorer: str = field(default="policy", metadata={"help": "'policy' (pi_k with feedback, the paper's) or 'reference' (the base model as in-context critic)."})
+    alpha: float = field(default=1.0, metadata={"help": "Step alpha >= 0 of pi* (trust region [0, 1]; > 1 extrapolates)."})
+    icl_scorer: str = field(default="auto", metadata={"help": "'policy' (pi_k with feedback, the paper's), 'reference' (the base model as in-context critic) or 'auto' (reference for the target loss on adapters)."})
     num_feedback_samples: int = field(default=1, metadata={"help": "Reflector samples per state."})
     max_feedback_chars: int = field(default=300, metadata={"help": "Longest feedback inserted into a prompt."})
     reflector_timeout: float | None = field(default=None, metadata={"help": "Seconds per reflector call (None: no limit)."})
@@ -249,8 +258,8 @@ class RICOLConfig(TrainingArguments):
     hub_push_trajectories: bool = field(default=False, metadata={"help": "push_to_hub also uploads trajectories."})
 
     # TrainingArguments defaults that suit RICOL
-    learning_rate: float = field(default=1e-4, metadata={"help": "Initial AdamW learning rate (LoRA)."})
-    per_device_train_batch_size: int = field(default=4, metadata={"help": "States per micro-batch."})
+    learning_rate: float = field(default=1e-3, metadata={"help": "Initial AdamW learning rate (LoRA)."})
+    per_device_train_batch_size: int = field(default=8, metadata={"help": "States per micro-batch."})
     lr_scheduler_type: str = field(default="constant", metadata={"help": "Scheduler (the step count is only bounded in advance)."})
     logging_steps: float = field(default=1, metadata={"help": "Log every X optimizer steps."})
     save_strategy: str = field(default="no", metadata={"help": "Checkpoint strategy ('no', 'steps', 'epoch')."})
@@ -321,8 +330,8 @@ class RICOLConfig(TrainingArguments):
               f"feedback_position must be one of {FEEDBACK_POSITIONS}, got {self.feedback_position!r}")
         check(self.monte_carlo_baseline in ("batch", "state", None),
               f"monte_carlo_baseline must be 'batch', 'state' or None, got {self.monte_carlo_baseline!r}")
-        check(self.icl_scorer in ("policy", "reference"),
-              f"icl_scorer must be 'policy' or 'reference', got {self.icl_scorer!r}")
+        check(self.icl_scorer in ("auto", "policy", "reference"),
+              f"icl_scorer must be 'auto', 'policy' or 'reference', got {self.icl_scorer!r}")
         check(self.scoring_precision in ("auto", "fp32", "bf16"),
               f"scoring_precision must be 'auto', 'fp32' or 'bf16', got {self.scoring_precision!r}")
         check(isinstance(self.group_size, int) and not isinstance(self.group_size, bool) and self.group_size >= 1,

@@ -258,6 +258,9 @@ class RICOLTrainer(Trainer):
             model = get_peft_model(model, peft_config)
         if args.icl_scorer == "reference" and not hasattr(model, "disable_adapter"):
             raise ValueError("icl_scorer='reference' needs adapters (peft_config): the critic is the model with its adapter disabled")
+        #: the in-context critic of this run ("policy" or "reference"; RICOLConfig.icl_scorer="auto" resolved)
+        self.icl_scorer = args.icl_scorer if args.icl_scorer != "auto" else (
+            "reference" if args.loss_type == "target" and hasattr(model, "disable_adapter") else "policy")
         if args.kl_coef > 0 and not hasattr(model, "disable_adapter"):
             raise ValueError("kl_coef > 0 needs adapters (peft_config): the reference is the model with its adapter disabled")
         if hasattr(model, "add_model_tags"):
@@ -433,7 +436,7 @@ class RICOLTrainer(Trainer):
         keep_teacher = args.loss_type == "self_distill" and args.distillation_mode != "sampled_token"
         self._teacher = None
         if len(data):
-            if args.advantage_estimator == "ricl" and args.icl_scorer == "reference":
+            if args.advantage_estimator == "ricl" and self.icl_scorer == "reference":
                 # pi_k as it acted (or scored now, offline), then pi and pi' of the frozen critic
                 policy = data["action_logprobs"] if recorded_policy else self.scorer.score(data["prompt"], data["actions"]).logprobs.tolist()
                 data = data.add_column("logprobs_policy", [list(map(float, row[: len(a)])) for row, a in zip(policy, data["actions"])])
