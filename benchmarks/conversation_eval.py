@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import sys
 import statistics
 import time
 
@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
     same = all(a["completion_ids"] == b["completion_ids"] for a, b in zip(played["kept"], played["plain"]))
     steps = sum(e["length"] for e in played["kept"])
     result = {
-        "command": "python benchmarks/conversation_eval.py " + " ".join(argv if argv is not None else os.sys.argv[1:]),
+        "command": "python benchmarks/conversation_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "args": vars(args), "env_steps": steps, "same_actions": same,
         "seconds": {m: statistics.median(t) for m, t in times.items()}, "all_seconds": times,
         "tokens_forwarded": tokens,
