@@ -44,6 +44,10 @@ def test_report_to_tensorboard(tmp_path, monkeypatch):
     for tag, value in expected.items():
         (event,) = events.Scalars(tag)   # one iteration: one point, at step 0
         assert event.step == 0 and math.isclose(event.value, value, rel_tol=1e-5, abs_tol=1e-7), tag
+    record = trainer.iteration_records()[0]
+    for key in AFTER_THE_UPDATE:   # logged once the update is done
+        (event,) = events.Scalars(f"train/{key}")
+        assert math.isclose(event.value, record[key], rel_tol=1e-5), key
     assert [e.value for e in events.Scalars("train/loss")] == pytest.approx(losses(trainer), rel=1e-5)
     assert [e.step for e in events.Scalars("train/loss")] == list(range(1, trainer.state.global_step + 1))
 

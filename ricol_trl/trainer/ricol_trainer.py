@@ -604,13 +604,17 @@ class RICOLTrainer(Trainer):
         # evaluations run inside the training loop are not optimisation time
         elapsed = time.perf_counter() - self._iteration_started - self._eval_seconds
         path = self._iteration_path(self._buffer_iteration) / "metrics.json"
+        after = {"time/train": elapsed}
         if self.args.save_trajectories and path.exists():
             record = json.loads(path.read_text())
             record.setdefault("time/train", elapsed)
             if "fit/kl_target_after" not in record:
                 record.update(self._fit_after())
             storage.rewrite_metrics(path, record, durable=self.args.durable_saves)
+            after = {k: float(record[k]) for k in ("time/train", "fit/kl_target_after") if k in record}
         self._iteration_started = None
+        # what is known only after the update reaches the trackers too (the rest was logged at its start)
+        self.log(after)
 
     def _rows(self, data: datasets.Dataset) -> list[dict]:
         rows = []
