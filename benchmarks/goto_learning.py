@@ -55,7 +55,7 @@ import sys
 import time
 
 METHODS = {
-    "ricol": {"advantage_estimator": "ricl", "loss_type": "target"},
+    "ricol": {"advantage_estimator": "ricl", "loss_type": "target", "icl_scorer": "policy"},
     "ricol_reference": {"advantage_estimator": "ricl", "loss_type": "target", "icl_scorer": "reference"},
     "expert": {"advantage_estimator": "expert", "loss_type": "target"},
     "rwr": {"advantage_estimator": "rwr", "loss_type": "token_awr"},
@@ -383,8 +383,10 @@ def main(argv=None) -> dict:
     results_dir = os.path.join(args.workdir, "results")
     os.makedirs(results_dir, exist_ok=True)
 
-    # what a saved run depends on: a resume with other settings must not mix its runs in
-    settings = {k: v for k, v in vars(args).items() if k not in ("methods", "seeds", "workdir", "output", "report")}
+    # what a saved run depends on: a resume with other settings must not mix its runs in (how often
+    # a run was evaluated changes which points it has, not what it learned: runs may differ in it)
+    settings = {k: v for k, v in vars(args).items()
+                if k not in ("methods", "seeds", "workdir", "output", "report", "eval_every")}
     defaults = vars(parse_args([]))   # a setting added later reads as its default in older runs
     base_settings = {k: settings[k] for k in ("model", "env", "env_kwargs", "history_window", "eval_episodes")}
 

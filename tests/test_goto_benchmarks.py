@@ -44,6 +44,8 @@ def test_goto_learning_runs_resumes_and_reports(tmp_path):
     assert summary["runs"][0]["settings"]["unseen"] == "search"
     with pytest.raises(SystemExit, match=r"other settings \(lr\)"):   # never mixes runs of two recipes
         bench.main(argv + ["--lr", "0.01"])
+    # how often a run was evaluated is not part of its recipe
+    assert bench.main(argv + ["--report", "--eval-every", "2"])["methods"].keys() == summary["methods"].keys()
 
 
 @pytest.mark.slow
