@@ -7,10 +7,14 @@ agent's actions (trained, ``env_mask`` 1) interleaved with the environment's obs
 is ``num_generations`` episodes from the same reset seed, so GRPO's group baseline compares
 episodes that started in the same state.
 
-The agent acts by action-set scoring (:class:`~ricol_trl.scoring.ActionScorer`, sampled at
-``temperature``), as RICOL's policy does; the tokens of each chosen action and its log-probs are
-what GRPO's importance ratio sees. Unlike RICOL's prompts (the last ``history_window`` steps) the
-conversation keeps the whole episode, as multi-turn GRPO does.
+The episodes are played by the same stepping loop as RICOL's rollouts and evaluations
+(:func:`~ricol_trl.rollout.run_rollouts`, with ``conversation=True``): the agent acts by
+action-set scoring (:class:`~ricol_trl.scoring.ActionScorer`, sampled at ``temperature``), as
+RICOL's policy does, and the tokens of each chosen action and their log-probs
+(:attr:`~ricol_trl.rollout.Decision.token_logprobs`) are what GRPO's importance ratio sees.
+Unlike RICOL's prompts (the last ``history_window`` steps) the prompt keeps the whole episode
+(:func:`~ricol_trl.prompts.build_conversation`), as multi-turn GRPO does; each live
+conversation's KV cache is kept, so a turn costs its new tokens only.
 
     from trl import GRPOConfig, GRPOTrainer
     from ricol_trl.grpo import episode_return_reward, episode_prompts, make_rollout_func
@@ -32,6 +36,7 @@ import torch
 
 from .envs import make_env
 from .prompts import build_conversation
+from .rollout import ScoringPolicy, run_rollouts
 from .scoring import ActionScorer, encode_prompt
 
 __all__ = ["episode_prompts", "make_rollout_func", "play_conversations", "episode_return_reward"]
@@ -55,75 +60,54 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
                        temperature: float = 1.0, greedy: bool = False, generator: torch.Generator | None = None,
                        env_kwargs: dict | None = None, scorer: ActionScorer | None = None,
                        num_envs: int = 8) -> list[dict[str, Any]]:
-    """Play one episode per seed as one growing conversation (:func:`~ricol_trl.prompts.build_conversation`),
-    ``num_envs`` episodes in lockstep at a time.
+    """Play one episode per seed as one growing conversation, ``num_envs`` at a time.
 
-    The default scorer keeps each live conversation's KV cache (``prompt_cache_size=num_envs``),
-    so a step runs only the tokens the last turn added; pass ``scorer`` to score otherwise.
+    The rollout is :func:`~ricol_trl.rollout.run_rollouts` with ``conversation=True`` (the prompt
+    of every step is :func:`~ricol_trl.prompts.build_conversation` of the episode so far); this
+    function lays each episode out as GRPO's one completion. The default scorer keeps each live
+    conversation's KV cache (``prompt_cache_size=num_envs``), so a step runs only the tokens its
+    last turn added; pass ``scorer`` to score otherwise.
 
-    Returns per episode: ``prompt_ids``, ``completion_ids``, ``env_mask`` (1 on action tokens),
-    ``logprobs`` (of the sampled action tokens; 0 on observation tokens), ``episode_return``,
-    ``success``, ``length``.
+    Returns per episode, in the order of ``seeds``: ``prompt_ids``, ``completion_ids``,
+    ``env_mask`` (1 on action tokens), ``logprobs`` (of the sampled action tokens; 0 on
+    observation tokens), ``episode_return``, ``success``, ``length``.
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     scorer = scorer or ActionScorer(model, tokenizer, temperature=temperature, prompt_cache_size=num_envs)
-    played = []
-    for start in range(0, len(seeds), num_envs):
-        played += _play_group(scorer, tokenizer, env_id, seeds[start : start + num_envs], max_episode_steps, greedy,
-                              generator, env_kwargs)
-    return played
+    rollout = run_rollouts(ScoringPolicy(scorer, generator=generator), env_id, len(seeds), num_envs=num_envs,
+                           seeds=[int(s) for s in seeds], greedy=greedy, max_episode_steps=max_episode_steps,
+                           env_kwargs=env_kwargs, conversation=True, keep_decisions=True, progress=False)
+    by_episode: dict[str, list[dict]] = {}
+    for row in rollout.rows:
+        by_episode.setdefault(row["episode_id"], []).append(row)
+    return [_one_completion(tokenizer, rows, rollout.decisions[episode]) for episode, rows in sorted(by_episode.items())]
 
 
-def _play_group(scorer, tokenizer, env_id, seeds, max_episode_steps, greedy, generator, env_kwargs):
-    episodes = []
-    for seed in seeds:
-        env = make_env(env_id, **(env_kwargs or {}))
-        observation, _ = env.reset(seed=int(seed))
-        prompt_ids = encode_prompt(tokenizer, build_conversation(env.instruction, observation))
-        episodes.append({"env": env, "observation": observation, "history": [], "prompt_ids": prompt_ids,
-                         "completion_ids": [], "env_mask": [], "logprobs": [], "episode_return": 0.0,
-                         "success": False, "length": 0, "done": False})
-    for step in range(max_episode_steps):
-        live = [e for e in episodes if not e["done"]]
-        if not live:
-            break
-        conversations = [build_conversation(e["env"].instruction, e["observation"], e["history"]) for e in live]
-        scores = scorer.score(conversations, [list(e["env"].actions) for e in live])
-        for b, episode in enumerate(live):
-            actions = list(episode["env"].actions)
-            logp = scores.logprobs[b, : len(actions)]
-            index = int(torch.argmax(logp)) if greedy else int(torch.multinomial(logp.exp(), 1, generator=generator))
-            action = actions[index]
-            episode["completion_ids"] += scores.completion_ids[b][index]
-            episode["env_mask"] += [1] * len(scores.completion_ids[b][index])
-            episode["logprobs"] += scores.token_logprobs[b][index].tolist()
-            episode["history"].append((episode["observation"], action))
-            observation, reward, terminated, truncated, info = episode["env"].step(action)
-            episode["observation"] = observation
-            episode["episode_return"] += float(reward)
-            episode["length"] += 1
-            if terminated or truncated or step + 1 == max_episode_steps:
-                episode["done"] = True
-                episode["success"] = bool(info.get("success", terminated and reward > 0))
-                continue
-            # the observation turn: what the chat template puts between this answer and the next one
-            full = encode_prompt(tokenizer, build_conversation(episode["env"].instruction, observation, episode["history"]))
-            so_far = episode["prompt_ids"] + episode["completion_ids"]
+def _one_completion(tokenizer, rows: list[dict], decisions: list) -> dict[str, Any]:
+    """An episode's rows (step order) and decisions as GRPO's prompt and one completion: each
+    action's tokens (trained), and between them the observation turn the chat template adds."""
+    prompt_ids = encode_prompt(tokenizer, rows[0]["prompt"])
+    completion, env_mask, logprobs = [], [], []
+    for step, (row, decision) in enumerate(zip(rows, decisions)):
+        if step:
+            full = encode_prompt(tokenizer, row["prompt"])
+            so_far = prompt_ids + completion
             if full[: len(so_far)] != so_far:
                 raise RuntimeError("the chat template does not extend the conversation token by token; "
                                    "multi-turn GRPO needs a template that only appends")
             turn = full[len(so_far):]
-            episode["completion_ids"] += turn
-            episode["env_mask"] += [0] * len(turn)
-            episode["logprobs"] += [0.0] * len(turn)
-    for episode in episodes:
-        env = episode.pop("env")
-        if hasattr(env, "close"):
-            env.close()
-        for key in ("observation", "history", "done"):
-            del episode[key]
-    return episodes
+            completion += turn
+            env_mask += [0] * len(turn)
+            logprobs += [0.0] * len(turn)
+        completion += decision.token_ids
+        env_mask += [1] * len(decision.token_ids)
+        # a decision drawn uniformly past broken (NaN) scores has no token log-probabilities: NaN,
+        # which TRL neutralises in its importance-sampling correction
+        logprobs += decision.token_logprobs or [float("nan")] * len(decision.token_ids)
+    return {"prompt_ids": prompt_ids, "completion_ids": completion, "env_mask": env_mask, "logprobs": logprobs,
+            "episode_return": float(sum(row["reward"] for row in rows)), "success": bool(rows[-1]["episode_success"]),
+            "length": len(rows)}
 
 
 def make_rollout_func(env_id: str, prompts: datasets.Dataset, max_episode_steps: int = 64, temperature: float = 1.0,

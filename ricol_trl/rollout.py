@@ -26,7 +26,7 @@ import datasets
 import torch
 
 from .envs import TimeLimit, make_env, parse_action, validate_action_set
-from .prompts import build_messages
+from .prompts import build_conversation, build_messages
 from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
@@ -45,6 +45,10 @@ class Decision:
     logprobs: list[float] = field(default_factory=list)
     #: taken uniformly because the policy's scores held NaN (the logprobs are then the uniform ones)
     fallback: bool = False
+    #: the chosen action's token ids and their log-probabilities under the policy (ScoringPolicy;
+    #: what a token-level update such as GRPO trains on); ``None`` where unknown or fallen back
+    token_ids: list[int] | None = None
+    token_logprobs: list[float] | None = None
 
 
 class ScoringPolicy:
@@ -61,21 +65,27 @@ class ScoringPolicy:
         temperature: sampling temperature over the action set (applied to the logits of every
             token, as in generation); ``greedy=True`` in :meth:`act` takes the argmax instead.
         seed: seed of the sampling generator (``None``: nondeterministic).
+        generator: a ``torch.Generator`` to sample with instead (``seed`` is then ignored), e.g.
+            one that carries on across rollouts.
         **scorer_kwargs: passed to :class:`~ricol_trl.scoring.ActionScorer` (``method``,
             ``batch_size``, ``precision``, ...).
     """
 
-    def __init__(self, model, tokenizer=None, temperature: float = 1.0, seed: int | None = 0, **scorer_kwargs):
+    def __init__(self, model, tokenizer=None, temperature: float = 1.0, seed: int | None = 0,
+                 generator: torch.Generator | None = None, **scorer_kwargs):
         self.scorer = model if isinstance(model, ActionScorer) else ActionScorer(
             model, tokenizer, temperature=temperature, **scorer_kwargs
         )
-        self.generator = torch.Generator()
         #: decisions taken uniformly because the scores held NaN (or no finite value)
         self.nonfinite_fallbacks = 0
-        if seed is not None:
-            self.generator.manual_seed(seed)
+        if generator is not None:
+            self.generator = generator
         else:
-            self.generator.seed()
+            self.generator = torch.Generator()
+            if seed is not None:
+                self.generator.manual_seed(seed)
+            else:
+                self.generator.seed()
 
     def act(self, prompts: Sequence[list[dict]], action_sets: Sequence[list[str]], greedy: bool = False) -> list[Decision]:
         """Choose one action per prompt; ``action_sets[i]`` must be non-empty."""
@@ -95,7 +105,9 @@ class ScoringPolicy:
                 index = int(torch.argmax(logprobs))
             else:
                 index = int(torch.multinomial(logprobs.exp(), 1, generator=self.generator))
-            decisions.append(Decision(action_set[index], index, logprobs.tolist(), fallback=bool(fallback)))
+            tokens = None if fallback else scores.token_logprobs[b][index].tolist()
+            decisions.append(Decision(action_set[index], index, logprobs.tolist(), fallback=bool(fallback),
+                                      token_ids=list(scores.completion_ids[b][index]), token_logprobs=tokens))
         return decisions
 
 
@@ -178,6 +190,7 @@ class _Slot:
     state: Any = None
     history: list = field(default_factory=list)
     rows: list = field(default_factory=list)
+    decisions: list = field(default_factory=list)
     seen: set = field(default_factory=set)     # (state, prompt) keys already acted on, for stop_on_repeat
 
 
@@ -194,12 +207,14 @@ class DroppedEpisode:
 class Rollout:
     """What :func:`run_rollouts` produced: the rows (one per step, :mod:`ricol_trl.trajectories`'s
     schema), the episodes dropped because their environment raised (each replaced by one on a
-    spare seed), and how many decisions were taken uniformly because the policy's scores held NaN
-    (:attr:`Decision.fallback`)."""
+    spare seed), how many decisions were taken uniformly because the policy's scores held NaN
+    (:attr:`Decision.fallback`), and with ``keep_decisions=True`` every finished episode's
+    decisions in step order, by ``episode_id``."""
 
     rows: datasets.Dataset
     dropped: list[DroppedEpisode]
     fallbacks: int
+    decisions: dict[str, list[Decision]] = field(default_factory=dict)
 
 
 class _Episodes:
@@ -218,6 +233,7 @@ class _Episodes:
         self.next_episode = 0
         self.quota = num_episodes
         self.rows: list[dict] = []
+        self.decisions: dict[str, list[Decision]] = {}
         self.dropped: list[DroppedEpisode] = []
         # a dropped episode is replaced by one more, on a seed no other episode of the call uses
         self.spare_seed = (max(seeds) + 1) if seeds is not None and len(seeds) else seed + num_episodes
@@ -281,6 +297,8 @@ class _Episodes:
         if self.on_episode_end is not None:
             self.on_episode_end(slot.rows)
         self.rows.extend(slot.rows)
+        if slot.rows:
+            self.decisions[slot.rows[0]["episode_id"]] = slot.decisions
         if self.bar is not None:
             self.bar.update(1)
         self.slots[slot_index] = self.start(slot_index)
@@ -310,6 +328,8 @@ def run_rollouts(
     on_episode_end: Callable[[list[dict]], None] | None = None,
     max_env_failures: int = 10,
     stop_on_repeat: bool = False,
+    conversation: bool = False,
+    keep_decisions: bool = False,
 ) -> Rollout:
     """Play ``num_episodes`` episodes; return their rows and what was lost on the way.
 
@@ -343,6 +363,12 @@ def run_rollouts(
             cycle up to the step limit, so the episode's success and return are what playing
             it out would give (up to exact ties in the scores), at a fraction of the cost; its
             length counts the steps played. Environments that report no state are played out.
+        conversation: prompt every step with the whole episode so far as one chat
+            (:func:`~ricol_trl.prompts.build_conversation`, multi-turn GRPO's policy) instead of
+            the last ``history_window`` steps; no ``feedback_fn``.
+        keep_decisions: return every finished episode's :class:`Decision` objects in
+            :attr:`Rollout.decisions` (their tokens and token log-probabilities, for a
+            token-level update).
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -352,6 +378,8 @@ def run_rollouts(
         raise ValueError(f"history_window must be >= 0, got {history_window}")
     if stop_on_repeat and not greedy:
         raise ValueError("stop_on_repeat needs greedy=True: a sampling policy can leave a repeated state")
+    if conversation and feedback_fn is not None:
+        raise ValueError("conversation=True prompts with the whole episode: it takes no feedback_fn")
     if seeds is not None and len(seeds) != num_episodes:
         raise ValueError(f"{len(seeds)} seeds given for {num_episodes} episodes")
     specs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
@@ -378,7 +406,11 @@ def run_rollouts(
                     feedback = feedback_fn(
                         {"env": slot.env, "observation": slot.observation, "history": slot.history, "step": len(slot.rows)}
                     )
-                prompt = build_messages(slot.env.instruction, slot.observation, slot.history, history_window, feedback=feedback)
+                if conversation:
+                    prompt = build_conversation(slot.env.instruction, slot.observation, slot.history)
+                else:
+                    prompt = build_messages(slot.env.instruction, slot.observation, slot.history, history_window,
+                                            feedback=feedback)
                 if stop_on_repeat and isinstance(slot.state, dict):
                     key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt))
                     if key in slot.seen:   # a greedy cycle: the rest of the episode repeats it
@@ -434,6 +466,8 @@ def run_rollouts(
                         "env_state": state_json(slot.state),
                     }
                 )
+                if keep_decisions:
+                    slot.decisions.append(decision)
                 slot.history.append((slot.observation, played))
                 slot.observation = next_observation
                 slot.state = info.get("state")
@@ -444,7 +478,8 @@ def run_rollouts(
             bar.close()
         book.close()
     book.rows.sort(key=lambda row: (row["episode_id"], row["step"]))
-    return Rollout(datasets.Dataset.from_list(book.rows, features=FEATURES), book.dropped, fallbacks)
+    return Rollout(datasets.Dataset.from_list(book.rows, features=FEATURES), book.dropped, fallbacks,
+                   book.decisions if keep_decisions else {})
 
 
 def collect_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, **kwargs) -> datasets.Dataset:

@@ -297,3 +297,26 @@ def test_stop_on_repeat_ends_greedy_cycles_with_the_outcome_of_playing_them_out(
     assert len(cut) < len(full)
     with pytest.raises(ValueError, match="greedy"):
         collect_rollouts(_ObservationPolicy(), "babyai/goto", num_episodes=1, stop_on_repeat=True)
+
+
+def test_conversation_prompts_grow_and_decisions_come_back(tiny):
+    model, tokenizer = tiny
+    policy = ScoringPolicy(model, tokenizer, seed=0)
+    rollout = run_rollouts(policy, "keydoor", num_episodes=3, num_envs=2, max_episode_steps=4, conversation=True,
+                           keep_decisions=True, progress=False)
+    rows = rollout.rows
+    assert sorted(rollout.decisions) == sorted(set(rows["episode_id"]))
+    for episode, decisions in rollout.decisions.items():
+        steps = [r for r in rows if r["episode_id"] == episode]
+        assert len(decisions) == len(steps)
+        for step, (row, decision) in enumerate(zip(steps, decisions)):
+            # the whole episode so far: system, then a user turn per step and an assistant turn per past action
+            assert len(row["prompt"]) == 2 + 2 * step
+            if step:
+                assert row["prompt"][: len(steps[step - 1]["prompt"])] == steps[step - 1]["prompt"]
+                assert row["prompt"][-2] == {"role": "assistant", "content": steps[step - 1]["action_played"]}
+            assert decision.text == row["action"] and decision.token_ids == policy.scorer.completion_ids(row["action"])
+            assert len(decision.token_logprobs) == len(decision.token_ids) and all(lp <= 0 for lp in decision.token_logprobs)
+    assert run_rollouts(policy, "keydoor", num_episodes=1, progress=False).decisions == {}   # only when asked
+    with pytest.raises(ValueError, match="no feedback_fn"):
+        run_rollouts(policy, "keydoor", num_episodes=1, conversation=True, feedback_fn=lambda c: "x", progress=False)
