@@ -226,8 +226,7 @@ def test_target_loss_equals_a_hand_computation(tmp_path):
     targets = [[0.2, 0.5, 0.3], [0.9, 0.05, 0.05]]
     rows = [{"prompt_ids": encode_prompt(tokenizer, p), "action_ids": [trainer.scorer.completion_ids(a) for a in actions],
              "weights": w} for p, w in zip(prompts, targets)]
-    trainer._buffer, trainer._micro_batches, trainer._cursor = rows, [[0, 1]], 0
-    loss = trainer.compute_loss(model, {})
+    loss = trainer.micro_batch_loss(model, rows)
     expected = torch.stack([
         -(torch.tensor(w) * _hand_logprobs(model, r["prompt_ids"], r["action_ids"])).sum() for r, w in zip(rows, targets)
     ]).mean()
@@ -242,8 +241,7 @@ def test_token_awr_loss_equals_a_hand_computation(tmp_path):
     weights = [[0.5 + j for j in range(len(c))] for c in completions]
     rows = [{"prompt_ids": encode_prompt(tokenizer, p), "completion_ids": c, "weights": w}
             for p, c, w in zip(prompts, completions, weights)]
-    trainer._buffer, trainer._micro_batches, trainer._cursor = rows, [[0, 1]], 0
-    loss = trainer.compute_loss(model, {})
+    loss = trainer.micro_batch_loss(model, rows)
     total, count = 0.0, 0
     for r in rows:
         logp = torch.log_softmax(model(torch.tensor([r["prompt_ids"] + r["completion_ids"]])).logits[0].float(), -1)
@@ -278,22 +276,20 @@ def test_self_distill_loss_on_a_tiny_model_equals_a_hand_written_kl(tmp_path):
     rows = [{"prompt_ids": encode_prompt(tokenizer, p), "completion_ids": c, "weights": [1.0] * len(c), "row": r,
              "teacher": t.gather(-1, torch.tensor(c)[:, None]).squeeze(-1).tolist(), "old_logp": o.tolist()}
             for r, (p, c, t, o) in enumerate(zip(prompts, completions, teachers, olds))]
-    trainer._buffer, trainer._micro_batches, trainer._teacher = rows, [[0, 1]], teachers
     students = [token_logprobs(p, c) for p, c in zip(prompts, completions)]
     # full logits, reverse KL (distillation_alpha = 1): mean over steps of the mean over tokens of KL(p_theta || p')
-    trainer._cursor = 0
-    loss = trainer.compute_loss(model, {})
+    loss = trainer.micro_batch_loss(model, rows, vocabulary_teacher=teachers)
     hand = torch.stack([(s.exp() * (s - t)).sum(-1).mean() for s, t in zip(students, teachers)]).mean()
     assert torch.allclose(loss, hand, atol=1e-5)
     # forward KL (distillation_alpha = 0)
-    trainer.args.distillation_alpha, trainer._cursor = 0.0, 0
+    trainer.args.distillation_alpha = 0.0
     hand = torch.stack([(t.exp() * (t - s)).sum(-1).mean() for s, t in zip(students, teachers)]).mean()
-    assert torch.allclose(trainer.compute_loss(model, {}), hand, atol=1e-5)
+    assert torch.allclose(trainer.micro_batch_loss(model, rows, vocabulary_teacher=teachers), hand, atol=1e-5)
     # sampled token (SDPO's default): sg(log p_theta(y) - log p'(y)) log p_theta(y) on the taken tokens
-    trainer.args.distillation_mode, trainer.args.distillation_alpha, trainer._cursor = "sampled_token", 1.0, 0
+    trainer.args.distillation_mode, trainer.args.distillation_alpha = "sampled_token", 1.0
     taken = [s.gather(-1, torch.tensor(c)[:, None]).squeeze(-1) for s, c in zip(students, completions)]
     hand = torch.stack([((s - torch.tensor(r["teacher"])) * s).mean() for s, r in zip(taken, rows)]).mean()
-    assert torch.allclose(trainer.compute_loss(model, {}), hand, atol=1e-5)
+    assert torch.allclose(trainer.micro_batch_loss(model, rows), hand, atol=1e-5)
 
 
 @pytest.mark.parametrize("mode", ["sampled_token", "full_logits"])

@@ -813,11 +813,30 @@ class RICOLTrainer(Trainer):
         return rows
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
-        """The weighted NLL of :mod:`ricol_trl.losses` on the next micro-batch of states."""
+        """The loss of the next micro-batch of the iteration's states (:meth:`micro_batch_loss`);
+        a non-finite one is replaced by a zero loss (the micro-batch is skipped, and counted)."""
         if not self._buffer:   # nothing trainable this iteration: a zero loss keeps the step count
             loss = sum((p * 0.0).sum() for p in model.parameters() if p.requires_grad)
             return (loss, None) if return_outputs else loss
-        rows = self._next_rows()
+        loss = self.micro_batch_loss(model, self._next_rows())
+        if not torch.isfinite(loss):
+            # a NaN/inf loss would corrupt the adapter: skip this micro-batch's gradient
+            self.skipped_nonfinite_steps += 1
+            warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
+            loss = sum((p * 0.0).sum() for p in model.parameters() if p.requires_grad)
+        return (loss, None) if return_outputs else loss
+
+    def micro_batch_loss(self, model, rows: list[dict], vocabulary_teacher: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """The update's loss on ``rows`` (:mod:`ricol_trl.losses`, per ``loss_type``), plus
+        ``kl_coef`` times the KL to the adapter-disabled model.
+
+        Each row holds ``prompt_ids`` and ``weights``, and ``action_ids`` (the K actions' tokens,
+        ``loss_type="target"``: ``weights`` is pi* over them) or ``completion_ids`` (the taken
+        action's tokens, token-level losses: one weight per token); ``self_distill`` rows add
+        ``teacher`` and ``old_logp`` (the taken tokens' log-probs under pi'_k and pi_k) and, for
+        the vocabulary modes, ``row``: the index of their ``[n_tokens, V]`` teacher in
+        ``vocabulary_teacher`` (default: the one kept for the current iteration).
+        """
         temperature = self.args.rollout_temperature
         prompts = [r["prompt_ids"] for r in rows]
         if self.args.loss_type == "target":
@@ -831,7 +850,8 @@ class RICOLTrainer(Trainer):
             completions = [r["completion_ids"] for r in rows]
             logits, targets, mask = completion_token_logits(model, prompts, completions, temperature)
             if self.args.loss_type == "self_distill":
-                loss = self._distillation_loss(rows, logits, targets, mask)
+                loss = self._distillation_loss(rows, logits, targets, mask,
+                                               self._teacher if vocabulary_teacher is None else vocabulary_teacher)
             else:
                 token_logp = token_logprobs(logits, targets)
                 loss = token_awr_loss(token_logp, _padded([r["weights"] for r in rows], token_logp), mask)
@@ -843,18 +863,13 @@ class RICOLTrainer(Trainer):
         if self.args.kl_coef > 0:
             self._record("kl_to_base", kl.detach())
             loss = loss + self.args.kl_coef * kl
-        if not torch.isfinite(loss):
-            # a NaN/inf loss would corrupt the adapter: skip this micro-batch's gradient
-            self.skipped_nonfinite_steps += 1
-            warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
-            loss = sum((p * 0.0).sum() for p in model.parameters() if p.requires_grad)
-        return (loss, None) if return_outputs else loss
+        return loss
 
     def _distillation_loss(self, rows: list[dict], logits: torch.Tensor, targets: torch.Tensor,
-                           mask: torch.Tensor) -> torch.Tensor:
+                           mask: torch.Tensor, vocabulary_teacher) -> torch.Tensor:
         """:func:`ricol_trl.losses.self_distill_loss` of a micro-batch toward the iteration's
-        teacher pi'_k: the taken tokens' log-probs from the rows, or the vocabulary log-probs
-        kept for the iteration (:attr:`_teacher`)."""
+        teacher pi'_k: the taken tokens' log-probs from the rows, or the vocabulary log-probs of
+        ``vocabulary_teacher`` (by each row's ``row``)."""
         args = self.args
         token_logp = logits.new_zeros(targets.shape)
         mask = mask & (_padded([r["weights"] for r in rows], token_logp) > 0)
@@ -863,7 +878,7 @@ class RICOLTrainer(Trainer):
         else:
             teacher = logits.new_zeros(logits.shape)
             for b, r in enumerate(rows):
-                values = self._teacher[r["row"]]
+                values = vocabulary_teacher[r["row"]]
                 teacher[b, : values.shape[0]] = values.to(device=logits.device, dtype=logits.dtype)
         return self_distill_loss(
             logits, targets, mask, teacher, mode=args.distillation_mode, alpha=args.distillation_alpha,
