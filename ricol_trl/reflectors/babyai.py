@@ -243,13 +243,9 @@ class BabyAIHindsightReflector(ScriptedReflector):
     Args:
         style: ``"brief"`` (default) only names the best action and what it does, never the
             action taken; ``"action"`` names the best action and nothing else (``"'go forward'
-            is the best action here."``), the phrasing that moves SmolLM2-135M furthest toward
-            the expert (docs/ricl_evidence.md, benchmarks/icl_signal.py); ``"recommend"`` judges the action taken and names the best one with the
-            reason. ``brief`` is the default because of the priming control of
-            docs/ricl_evidence.md: SmolLM2-135M raises the probability of any action the feedback
-            names, also when it calls it a mistake ("'Y' was a mistake here" moved log pi(Y) by
-            +3.4 nats), so feedback that names the mistake teaches a small model the mistake.
-            ``recommend`` suits models that pass that control.
+            is the best action here."``); ``"recommend"`` judges the action taken and names the
+            best one with the reason. How each phrasing moves the default model, and why
+            ``brief`` is the default and ``action`` the main job's: docs/reflectors.md.
         unseen: what to recommend while no object of the current subgoal is in the agent's view
             (:func:`in_view`, minigrid's own visibility). ``"plan"`` (default): the planner's
             optimal actions, which then depend on what the agent cannot see (whether the target
