@@ -563,10 +563,10 @@ class ActionScorer:
 
     _expanded_cache = staticmethod(expanded_cache)   # the name benchmarks/scoring_benchmark.py uses
 
-    def _kept_prompt(self, ids: list[int]) -> tuple[int, list | None, tuple | None]:
-        """The longest kept prompt that ``ids`` starts with: ``(tokens it covers, its KV tensors,
-        its key)``; without one, the shared-prefix cache's best (reused, not stored)."""
-        version = (self._weights_version(), self.precision)
+    def _kept_prompt(self, ids: list[int], version: tuple) -> tuple[int, list | None, tuple | None]:
+        """The longest kept prompt of weights ``version`` that ``ids`` starts with: ``(tokens it
+        covers, its KV tensors, its key)``; without one, the shared-prefix cache's best (reused, not
+        stored)."""
         best_key = None
         for key in self._prompt_cache:
             tokens, key_version = key
@@ -583,10 +583,10 @@ class ActionScorer:
         layers = [(keys[:, :, :shared], values[:, :, :shared]) for keys, values in self._prompt_cache[best_key]]
         return shared, layers, best_key
 
-    def _keep_prompt(self, ids: list[int], cache, extended: tuple | None) -> None:
+    def _keep_prompt(self, ids: list[int], cache, extended: tuple | None, version: tuple) -> None:
         """Keep the KV of ``ids`` (the first ``len(ids)`` positions of a packed forward's cache:
         the prompt comes before its continuations); the kept prompt it extends is dropped."""
-        key = (tuple(ids), (self._weights_version(), self.precision))
+        key = (tuple(ids), version)
         if key in self._prompt_cache:       # another conversation at the same point already kept it
             return
         n = len(ids)
@@ -599,7 +599,8 @@ class ActionScorer:
     def _score_packed(self, prompt_ids, completions, return_logits):
         keep = bool(self.prompt_cache_size)
         if keep:    # one prompt per batch in this mode
-            shared, prefix_layers, extended = self._kept_prompt(prompt_ids[0])
+            version = (self._weights_version(), self.precision)   # the same before and after this forward
+            shared, prefix_layers, extended = self._kept_prompt(prompt_ids[0], version)
         else:
             shared, prefix_layers = self._prefix(prompt_ids)
         batch = len(prompt_ids)
@@ -619,7 +620,7 @@ class ActionScorer:
             use_cache=keep or cache is not None,
         )
         if keep:
-            self._keep_prompt(prompt_ids[0], output_cache(output), extended)
+            self._keep_prompt(prompt_ids[0], output_cache(output), extended, version)
         if decoder is not None:
             hidden = output.last_hidden_state
         else:
