@@ -44,6 +44,7 @@ from .advantages import gigpo_advantages, monte_carlo_advantages, ricl_advantage
 from .prompts import with_feedback
 from .scoring import ActionScorer, uniform_logprobs, unusable_scores
 from .targets import ESTIMATORS
+from .trajectories import replace_columns
 
 __all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS", "GIGPO_ANCHORS", "TEACHER_DTYPE"]
 
@@ -182,7 +183,7 @@ def score_with_feedback(
     finally:
         if bar is not None:
             bar.close()
-    dataset = _replace(dataset, columns)
+    dataset = replace_columns(dataset, columns)
     return (dataset, teachers) if teacher_logprobs else dataset
 
 
@@ -253,9 +254,9 @@ def add_advantages(
     if estimator == "monte_carlo":
         state_ids = dataset["observation"] if baseline == "state" else None
         values = monte_carlo_advantages(dataset["return_to_go"], baseline=baseline, state_ids=state_ids)
-        return _replace(dataset, {"advantage": values.tolist()})
+        return replace_columns(dataset, {"advantage": values.tolist()})
     if estimator == "rwr":
-        return _replace(dataset, {"advantage": [float(g) for g in dataset["return_to_go"]]})
+        return replace_columns(dataset, {"advantage": [float(g) for g in dataset["return_to_go"]]})
 
     for column in ("logprobs_base", "logprobs_icl"):
         if column not in dataset.column_names:
@@ -281,8 +282,8 @@ def add_advantages(
             token_icl.append((torch.tensor(token_base) + torch.tensor(deltas).mean(0)).tolist())
         else:
             token_icl.append([])
-    return _replace(dataset, {"advantages": advantages, "log_z": log_zs, "advantage": taken_values,
-                              "token_advantages": token_values, "token_logprobs_icl": token_icl})
+    return replace_columns(dataset, {"advantages": advantages, "log_z": log_zs, "advantage": taken_values,
+                                     "token_advantages": token_values, "token_logprobs_icl": token_icl})
 
 
 def _add_gigpo(dataset: datasets.Dataset, gamma: float, step_weight: float, mode: str, anchor: str) -> datasets.Dataset:
@@ -306,13 +307,6 @@ def _add_gigpo(dataset: datasets.Dataset, gamma: float, step_weight: float, mode
     advantages, episode_level, step_level = gigpo_advantages(
         dataset["reward"], episodes, dataset["step"], groups, anchors,
         gamma=gamma, step_weight=step_weight, mode=mode)
-    return _replace(dataset, {"advantage": advantages.tolist(), "episode_advantage": episode_level.tolist(),
-                              "step_advantage": step_level.tolist()})
+    return replace_columns(dataset, {"advantage": advantages.tolist(), "episode_advantage": episode_level.tolist(),
+                                     "step_advantage": step_level.tolist()})
 
-
-def _replace(dataset: datasets.Dataset, columns: dict[str, Sequence]) -> datasets.Dataset:
-    for name, values in columns.items():
-        if name in dataset.column_names:
-            dataset = dataset.remove_columns(name)
-        dataset = dataset.add_column(name, list(values))
-    return dataset

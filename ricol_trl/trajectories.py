@@ -51,6 +51,7 @@ __all__ = [
     "validate_trajectories",
     "summarize",
     "success_interval",
+    "replace_columns",
     "episodes",
     "load_trajectories",
 ]
@@ -189,6 +190,17 @@ def summarize(dataset: datasets.Dataset) -> dict[str, float]:
         "mean_length": sum(len(rows) for rows in groups.values()) / len(groups),
         "invalid_action_rate": 1.0 - sum(valid) / len(valid),
     }
+
+
+def replace_columns(dataset: datasets.Dataset, columns: dict[str, Any]) -> datasets.Dataset:
+    """``dataset`` with each of ``columns`` (name -> one value per row) added, replacing a column
+    of that name if it has one (a trajectory scored before, as in a saved iteration, can be
+    scored again)."""
+    for name, values in columns.items():
+        if name in dataset.column_names:
+            dataset = dataset.remove_columns(name)
+        dataset = dataset.add_column(name, list(values))
+    return dataset
 
 
 def success_interval(rate: float, episodes: int, z: float = 1.96) -> tuple[float, float]:

@@ -117,3 +117,26 @@ def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp
     assert round_["ricol_reference"]["time/reflect"] > 0 and round_["rwr"]["time/reflect"] < round_["ricol"]["time/reflect"]
     for method in ("ricol_reference", "ricol"):
         assert result["summary"][f"ratio_{method}_over_rwr"]["median"] > 0
+
+
+@pytest.mark.slow
+def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
+    bench = load_benchmark("update_sweep")
+    argv = ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--agreement-states", "4",
+            "--workdir", str(tmp_path / "work"), "--output", str(tmp_path / "sweep.json"),
+            "--points", "base,learning_rate=0.05,lora_r=4"]
+    summary = bench.main(argv)
+    base, fast, small = summary["points"]
+    assert [p["point"] for p in summary["points"]] == ["base", "learning_rate=0.05", "lora_r=4"]
+    assert fast["settings"] == dict(bench.BASE, learning_rate=0.05) and small["settings"]["lora_r"] == 4
+    # every point trains on the one collected set of rows, from the same untrained policy
+    assert base["rows"] == fast["rows"] == small["rows"] > 0
+    assert base["agreement_argmax_before"] == fast["agreement_argmax_before"] == small["agreement_argmax_before"]
+    assert base["fit_kl_before"] == pytest.approx(fast["fit_kl_before"], abs=1e-6)
+    # a 50x learning rate moves the policy further from the base than the base recipe
+    assert fast["kl_to_base_after"] > base["kl_to_base_after"] >= 0
+    stamps = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "work/results").iterdir()}
+    assert bench.main(argv)["points"] == summary["points"]          # a rerun reads the saved points
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "work/results").iterdir()} == stamps
+    with pytest.raises(SystemExit, match="NAME=VALUE"):
+        bench.main(argv[:-1] + ["beta=2"])

@@ -347,6 +347,25 @@ def test_offline_mode_trains_on_a_saved_dataset(tmp_path):
         trainer.evaluate()
 
 
+def test_offline_mode_trains_again_on_a_saved_iteration_with_its_scores(tmp_path):
+    """An iteration folder of an earlier run (rows already scored, with advantages and
+    train_weights) is a valid offline dataset: it is scored again, not refused for its columns,
+    and the same fresh policy gives it the same targets."""
+    online = trainer_for(tmp_path / "online", env="keydoor", reflector=KeyDoorHindsightReflector())
+    assert online.icl_scorer == "reference"   # the default on adapters: the branch that adds logprobs_policy
+    online.train()
+    saved = datasets.load_from_disk(str(tmp_path / "online/out/trajectories/iteration-0000/rows"))
+    assert {"logprobs_policy", "train_weights", "advantage"} <= set(saved.column_names)
+    model, tokenizer = make_tiny_model()
+    offline = RICOLTrainer(model, args=config(tmp_path / "offline"), train_dataset=saved,
+                           reflector=KeyDoorHindsightReflector(), processing_class=tokenizer, peft_config=lora())
+    offline.train()
+    again = datasets.load_from_disk(str(tmp_path / "offline/out/trajectories/iteration-0000/rows"))
+    assert again["episode_id"] == saved["episode_id"]
+    for first, second in zip(saved["train_weights"], again["train_weights"]):
+        assert first == pytest.approx(second, abs=1e-5)
+
+
 def test_offline_dataset_with_bad_schema_is_refused(tmp_path):
     model, tokenizer = make_tiny_model()
     bad = datasets.Dataset.from_dict({"observation": ["x"]})

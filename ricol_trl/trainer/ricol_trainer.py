@@ -57,7 +57,7 @@ from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
 from ..scoring import ActionScorer, encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
-from ..trajectories import FEATURES, summarize, validate_trajectories
+from ..trajectories import FEATURES, replace_columns, summarize, validate_trajectories
 from . import reporting, storage
 from .ricol_config import RICOLConfig
 from .storage import last_complete_checkpoint
@@ -439,7 +439,7 @@ class RICOLTrainer(Trainer):
             if args.advantage_estimator == "ricl" and self.icl_scorer == "reference":
                 # pi_k as it acted (or scored now, offline), then pi and pi' of the frozen critic
                 policy = data["action_logprobs"] if recorded_policy else self.scorer.score(data["prompt"], data["actions"]).logprobs.tolist()
-                data = data.add_column("logprobs_policy", [list(map(float, row[: len(a)])) for row, a in zip(policy, data["actions"])])
+                data = replace_columns(data, {"logprobs_policy": [list(map(float, row[: len(a)])) for row, a in zip(policy, data["actions"])]})
                 self.scorer.clear_cache()
                 with self.model.disable_adapter():
                     data = score_with_feedback(data, self.scorer, feedback_position=args.feedback_position,
@@ -462,7 +462,7 @@ class RICOLTrainer(Trainer):
                                      "(a scripted expert such as BabyAIHindsightReflector); none of this iteration's "
                                      "steps has them")
                 if recorded_policy:   # pi_k as recorded while acting, for the KL metrics
-                    data = data.add_column("logprobs_base", data["action_logprobs"])
+                    data = replace_columns(data, {"logprobs_base": data["action_logprobs"]})
             else:
                 data = add_advantages(data, args.advantage_estimator, beta=args.beta, baseline=args.monte_carlo_baseline,
                                       gigpo_gamma=args.gigpo_gamma, gigpo_step_weight=args.gigpo_step_weight,
@@ -475,7 +475,7 @@ class RICOLTrainer(Trainer):
             weights, counts["nonfinite_rows"] = zero_nonfinite(weights, flagged)
             if counts["nonfinite_rows"]:
                 warnings.warn(f"iteration {iteration}: {counts['nonfinite_rows']} rows with non-finite scores get zero weight")
-            data = data.add_column(WEIGHTS_COLUMN, weights)
+            data = replace_columns(data, {WEIGHTS_COLUMN: weights})
         else:
             counts["nonfinite_rows"] = 0
         times["time/score"] = time.perf_counter() - started
