@@ -141,13 +141,12 @@ def mean_ci(values: Sequence[float]) -> dict[str, float]:
 
 def wilson(hits: int, n: int) -> dict[str, float]:
     """Rate with its 95 % Wilson score interval."""
+    from ricol_trl.trajectories import success_interval
+
     if n == 0:
         return {"rate": float("nan"), "low": float("nan"), "high": float("nan"), "hits": 0, "n": 0}
-    p = hits / n
-    denom = 1 + Z**2 / n
-    centre = (p + Z**2 / (2 * n)) / denom
-    half = Z * math.sqrt(p * (1 - p) / n + Z**2 / (4 * n * n)) / denom
-    return {"rate": p, "low": max(0.0, centre - half), "high": min(1.0, centre + half), "hits": int(hits), "n": int(n)}
+    low, high = success_interval(hits / n, n, Z)
+    return {"rate": hits / n, "low": low, "high": high, "hits": int(hits), "n": int(n)}
 
 
 # ----------------------------------------------------------------------------------------------
