@@ -332,7 +332,7 @@ def plot(table: dict, path: str, env: str, cap: int) -> None:
     for method, row in table.items():
         xs = [c["env_steps"] for c in row["curve"]]
         ys = [c["success_rate"] for c in row["curve"]]
-        ax.plot(xs, ys, marker="o", label=f"{method} ({len(row['seeds'])} seeds)")
+        ax.plot(xs, ys, marker="o", label=f"{method} ({len(row['seeds'])} seed{'s' if len(row['seeds']) != 1 else ''})")
         ax.fill_between(xs, [c["interval"][0] for c in row["curve"]], [c["interval"][1] for c in row["curve"]], alpha=0.12)
     ax.set_xlabel("environment steps (training rollouts)")
     ax.set_ylabel(f"greedy success, {cap}-step cap")
