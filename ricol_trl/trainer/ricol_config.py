@@ -205,8 +205,9 @@ class RICOLConfig(TrainingArguments):
 
     The learning defaults (``history_window=0``, ``alpha=1``, ``icl_scorer="auto"``,
     ``learning_rate=1e-3``, micro-batches of 8, one epoch per iteration) are the recipe measured to
-    learn BabyAI goto with the default model (docs/trainer.md, "What learns"); alpha, beta,
-    ``kl_coef``, the learning rate and the LoRA rank were not swept one by one.
+    learn BabyAI goto with the default model (docs/trainer.md, "What learns"); one update's
+    sweep of the learning rate, alpha and ``kl_coef`` is in the same page
+    (``benchmarks/update_sweep.py``).
     """
 
     num_iterations: int = field(default=4, metadata={"help": "Outer RICOL iterations."})
