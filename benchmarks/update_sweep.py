@@ -69,13 +69,13 @@ def _load(args):
     return load_model(None if args.model == "default" else args.model)
 
 
-def _config(args, output_dir: str, settings: dict, iterations: int = 1, eval_episodes: int = 0):
+def _config(args, output_dir: str, settings: dict, eval_episodes: int = 0):
     import torch
 
     from ricol_trl import RICOLConfig
 
     return RICOLConfig(
-        output_dir=output_dir, num_iterations=iterations, episodes_per_iteration=args.episodes, num_envs=args.episodes,
+        output_dir=output_dir, num_iterations=1, episodes_per_iteration=args.episodes, num_envs=args.episodes,
         epochs_per_iteration=settings["epochs_per_iteration"], per_device_train_batch_size=8,
         max_episode_steps=args.max_steps, history_window=0, learning_rate=settings["learning_rate"],
         alpha=settings["alpha"], kl_coef=settings["kl_coef"], advantage_estimator="ricl", loss_type="target",
@@ -112,16 +112,16 @@ def collect_rows(args) -> str:
 
 
 def kl_to_base(trainer, data) -> float:
-    """Mean KL(pi_theta || pi_base) over the action set on ``data``'s states."""
+    """Mean KL(pi_theta || pi_base) over the action set on ``data``'s states, pi_theta scored now."""
+    from ricol_trl.losses import action_set_kl, reference_model
+
     scorer = trainer.scorer
     policy = scorer.score(data["prompt"], data["actions"]).logprobs
-    scorer.clear_cache()
-    with trainer.model.disable_adapter():
+    scorer.clear_cache()   # the prefix cache is keyed by the weights, which disabling the adapter leaves untouched
+    with reference_model(trainer.model):
         base = scorer.score(data["prompt"], data["actions"]).logprobs
     scorer.clear_cache()
-    finite = policy.isfinite() & base.isfinite()
-    terms = (policy.exp() * (policy - base)).where(finite, 0.0)
-    return float(terms.sum(-1).mean())
+    return float(action_set_kl(policy, base, policy.isfinite() & base.isfinite()))
 
 
 def run_point(point: str, rows_path: str, args) -> dict:
@@ -135,8 +135,9 @@ def run_point(point: str, rows_path: str, args) -> dict:
     rows = datasets.load_from_disk(rows_path)
     model, tokenizer = _load(args)
     output_dir = os.path.join(args.workdir, point.replace("=", "-"))
-    trainer = RICOLTrainer(model, args=_config(args, output_dir, settings), train_dataset=rows, eval_env="babyai/goto",
-                           processing_class=tokenizer, reflector=_reflector(), peft_config=_lora(settings["lora_r"]))
+    trainer = RICOLTrainer(model, args=_config(args, output_dir, settings, args.eval_episodes), train_dataset=rows,
+                           eval_env="babyai/goto", processing_class=tokenizer, reflector=_reflector(),
+                           peft_config=_lora(settings["lora_r"]))
     started = time.perf_counter()
     trainer.train()
     seconds = time.perf_counter() - started
@@ -151,8 +152,7 @@ def run_point(point: str, rows_path: str, args) -> dict:
         "fit_kl_before": record.get("fit/kl_target_before"), "fit_kl_after": record.get("fit/kl_target_after"),
         "kl_to_base_after": kl_to_base(trainer, sample), "time_train": record.get("time/train"), "seconds": seconds,
     }
-    if args.eval_episodes:
-        trainer.args.eval_episodes = args.eval_episodes
+    if args.eval_episodes:   # eval_every_iterations=0: train() did not evaluate
         metrics = trainer.evaluate()
         rate, n = metrics["eval_success_rate"], int(metrics["eval_episodes"])
         result.update(success_rate=rate, success_interval=list(success_interval(rate, n)), eval_episodes=n)
