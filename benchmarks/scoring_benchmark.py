@@ -38,7 +38,7 @@ from ricol_trl.scoring import ActionScorer, _decoder_and_head, encode_prompt
 def floor_forward(scorer: ActionScorer, prompts) -> None:
     """One forward over each prompt's uncached tokens after the shared cached prefix."""
     prompt_ids = [encode_prompt(scorer.tokenizer, p) for p in prompts]
-    with torch.no_grad(), scorer._autocast():
+    with torch.no_grad(), scorer.autocast():
         for start in range(0, len(prompt_ids), scorer.batch_size):
             chunk = prompt_ids[start : start + scorer.batch_size]
             shared, layers = scorer._prefix(chunk)

@@ -59,7 +59,8 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of acting greedily")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
-                        help="scoring precision (default auto: bf16 where the hardware runs it natively, else fp32)")
+                        help="scoring precision (default auto: bf16 where the hardware runs it natively, else fp32; "
+                             "$RICOL_TRL_PRECISION forces what auto means)")
     parser.add_argument("--batch-size", type=int, default=16, help="states per forward pass (default 16)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="optional cap on episode length")
     parser.add_argument("--output-dir", default="outputs/eval", help="where trajectories and summary.json go")
@@ -390,12 +391,9 @@ def run_eval(args: argparse.Namespace) -> dict:
         if args.policy == "generation":
             policy = GenerationPolicy(model, tokenizer, temperature=args.temperature, seed=args.seed)
         else:
-            from .models import preferred_precision
-
-            precision = preferred_precision(model.device) if args.precision == "auto" else args.precision
-            policy = ScoringPolicy(
+            policy = ScoringPolicy(   # precision "auto" is resolved by the scorer, on the model's device
                 model, tokenizer, temperature=args.temperature, seed=args.seed,
-                precision=precision, batch_size=args.batch_size,
+                precision=args.precision, batch_size=args.batch_size,
             )
     loaded = time.perf_counter()
     dataset = collect_rollouts(
@@ -419,6 +417,7 @@ def run_eval(args: argparse.Namespace) -> dict:
         success_interval=list(success_interval(summary["success_rate"], summary["episodes"])),
         envs=envs,
         policy=args.policy,
+        precision=policy.scorer.precision if isinstance(policy, ScoringPolicy) else None,   # "auto" resolved
         greedy=not args.sample,
         steps=len(dataset),
         load_seconds=round(loaded - started, 2),

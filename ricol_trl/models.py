@@ -5,7 +5,8 @@
 * :func:`make_tiny_model` -- a small Llama or Qwen2 built from a config with a tokenizer trained on
   the spot and a ChatML chat template: fully offline and deterministic under a seed (for tests).
 * :func:`load_model` -- any of the above, a local folder or a Hub id, by name.
-* :func:`preferred_precision` -- ``"bf16"`` where the hardware runs it natively, else ``"fp32"``.
+* :func:`preferred_precision` -- ``"bf16"`` where the hardware runs it natively, else ``"fp32"``;
+  ``$RICOL_TRL_PRECISION`` forces it for the whole process.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 import torch
 
 from .durability import durable_replace
+from .scoring import PRECISION_ENV, preferred_precision  # noqa: F401  (re-exported)
 
 __all__ = [
     "DEFAULT_MODEL_NAME",
@@ -114,33 +116,6 @@ def load_default_model(
     tokenizer = AutoTokenizer.from_pretrained(folder)
     model.eval()
     return model.to(_device(device)), tokenizer
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def preferred_precision(device: str | torch.device | None = None) -> str:
-    """``"bf16"`` where bf16 matrix products run natively, else ``"fp32"``.
-
-    A CUDA device with bf16 support, or a CPU with AVX512-BF16 or AMX-BF16 (read from
-    ``/proc/cpuinfo``), gets ``"bf16"``. Any other CPU gets ``"fp32"``: there bf16 is emulated
-    and much slower (measured on an AMD EPYC with AVX2 only: a SmolLM2-135M forward over 500
-    tokens takes 5.6 s in bf16 against 0.92 s in fp32; see docs/trainer.md).
-    """
-    device = _device(device)
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    if device.type == "cpu":
-        return "bf16" if _cpu_flags() & {"avx512_bf16", "amx_bf16"} else "fp32"
-    return "fp32"
 
 
 def _device(device: str | torch.device | None) -> torch.device:

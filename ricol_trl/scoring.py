@@ -19,6 +19,9 @@ new to it:
 its cache copied to the K continuations) compute the same numbers and exist for tests and the
 benchmark.
 
+:func:`preferred_precision` says what ``precision="auto"`` means on this hardware (``bf16`` where it
+runs natively); ``$RICOL_TRL_PRECISION`` forces it for the whole process.
+
 An action's score is the sum of its tokens' log-probabilities, the tokens being the action text
 followed by the chat template's end-of-turn token (``include_end=True``), so "pick up" is scored as
 a complete answer rather than as the prefix of a longer one. ``logprobs`` are these sums
@@ -30,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import math
+import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
@@ -40,7 +44,7 @@ __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
     "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
     "cache_argument", "output_cache", "token_logprobs",
-    "uniform_logprobs",
+    "uniform_logprobs", "preferred_precision", "PRECISION_ENV",
 ]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
@@ -255,6 +259,52 @@ def _decoder_and_head(model):
     return decoder, head
 
 
+#: Forces what every ``"auto"`` precision resolves to in this process: ``fp32``, ``bf16`` or ``auto``.
+PRECISION_ENV = "RICOL_TRL_PRECISION"
+PRECISIONS = ("fp32", "bf16")
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def preferred_precision(device: str | torch.device | None = None) -> str:
+    """The precision an ``"auto"`` setting resolves to: ``"bf16"`` where bf16 matrix products run
+    natively, else ``"fp32"`` -- unless ``$RICOL_TRL_PRECISION`` forces one.
+
+    ``RICOL_TRL_PRECISION=fp32`` or ``=bf16`` makes every ``"auto"`` in the process (the trainer's
+    ``scoring_precision``, ``ActionScorer(precision="auto")``, ``ricol-trl eval --precision auto``)
+    resolve to that value, whatever the hardware; unset, empty or ``auto`` leaves the choice to the
+    hardware. Any other value raises ``ValueError``.
+
+    By hardware: a CUDA device with bf16 support, or a CPU with AVX512-BF16 or AMX-BF16 (read from
+    ``/proc/cpuinfo``), gets ``"bf16"``. Any other CPU gets ``"fp32"``: there bf16 is emulated
+    and much slower (measured on an AMD EPYC with AVX2 only: a SmolLM2-135M forward over 500
+    tokens takes 5.6 s in bf16 against 0.92 s in fp32; see docs/trainer.md).
+    """
+    forced = os.environ.get(PRECISION_ENV, "").strip().lower()
+    if forced in PRECISIONS:
+        return forced
+    if forced not in ("", "auto"):
+        raise ValueError(f"${PRECISION_ENV} must be 'fp32', 'bf16' or 'auto' (or unset), got "
+                         f"{os.environ[PRECISION_ENV]!r}")
+    if device is None:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        return "bf16" if _cpu_flags() & {"avx512_bf16", "amx_bf16"} else "fp32"
+    return "fp32"
+
+
 class ActionScorer:
     """Score finite action sets under a causal LM, fast.
 
@@ -266,8 +316,10 @@ class ActionScorer:
         temperature: logits are divided by it before the softmax (default 1.0).
         include_end: score the end-of-turn token after each action (default True).
         batch_size: states per forward pass (default 16).
-        precision: ``"fp32"`` (default, exact) or ``"bf16"`` (autocast; faster on CPUs with bf16
-            support and on GPUs, moves log-probs by up to ~0.2 nats on SmolLM2).
+        precision: ``"fp32"`` (default, exact), ``"bf16"`` (autocast; faster on CPUs with bf16
+            support and on GPUs, moves log-probs by up to ~0.2 nats on SmolLM2), or ``"auto"``:
+            :func:`preferred_precision` on the model's device, resolved here once (the
+            :attr:`precision` attribute holds the result).
         prefix_cache_size: how many shared-prefix KV caches to keep (LRU, default 8).
         min_extension: extend a cached prefix to a batch's longer common prefix only when that
             adds at least this many tokens (default 16; a shorter extension costs an extra
@@ -297,8 +349,8 @@ class ActionScorer:
             raise ValueError(f"method must be one of {SCORING_METHODS}, got {method!r}")
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision not in PRECISIONS + ("auto",):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if prompt_cache_size < 0:
@@ -311,7 +363,7 @@ class ActionScorer:
         self.temperature = float(temperature)
         self.include_end = include_end
         self.batch_size = batch_size
-        self.precision = precision
+        self.precision = precision if precision != "auto" else preferred_precision(self.device)
         self.prefix_cache_size = prefix_cache_size
         self.min_extension = min_extension
         self.prompt_cache_size = prompt_cache_size
@@ -360,7 +412,10 @@ class ActionScorer:
         active = tuple(self._tuner_layers[0].active_adapters) if self._tuner_layers else ()
         return sum(p._version for p in self.model.parameters()), disabled, active
 
-    def _autocast(self):
+    def autocast(self):
+        """The context this scorer's forwards run in: bf16 autocast on the model's device for
+        ``precision="bf16"``, else nothing. Other forwards whose results are compared with this
+        scorer's (e.g. a diagnostic on the same policy) run in it too."""
         if self.precision == "bf16":
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
@@ -424,7 +479,7 @@ class ActionScorer:
         was_training = self.model.training
         self.model.eval()
         try:
-            with self._autocast():
+            with self.autocast():
                 # kept prompts differ in length, so with them each prompt is its own batch
                 batch_size = 1 if self.prompt_cache_size else self.batch_size
                 for start in range(0, len(order), batch_size):

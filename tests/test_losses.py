@@ -24,6 +24,10 @@ from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import build_messages
 from ricol_trl.scoring import ActionScorer, common_prefix_length, encode_prompt, expanded_cache
 
+from precision_tolerance import RUN_PRECISION, assert_close
+
+pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
+
 ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
 # BabyAI-like: the game, its actions with descriptions, tips, the goal last (BALROG's structure)
 INSTRUCTION = (
@@ -193,13 +197,13 @@ def test_training_logprobs_equal_the_scorers(tiny_lora):
     """The shared-prefix training forward computes what the (prefix-caching) scorer acts with."""
     model, tokenizer = tiny_lora
     messages = [babyai_messages(i) for i in range(5)]
-    scorer = ActionScorer(model, tokenizer)
+    scorer = ActionScorer(model, tokenizer, precision=RUN_PRECISION)   # CI runs both precisions
     scores = scorer.score(messages, ACTIONS)
     assert scorer.stats["prefix_misses"] == 1
-    with torch.no_grad():
+    with torch.no_grad(), scorer.autocast():   # both sides in the same precision, other batch shapes
         logp, _ = packed_action_logprobs(model, [encode_prompt(tokenizer, m) for m in messages],
                                          [[scorer.completion_ids(a) for a in ACTIONS]] * len(messages))
-    assert torch.allclose(logp, scores.logprobs, atol=1e-5)
+    assert_close(logp, scores.logprobs, fp32=1e-5)
 
 
 def test_reference_forward_without_gradients(tiny_lora):

@@ -10,11 +10,15 @@ from ricol_trl.ricl import add_advantages, score_with_feedback
 from ricol_trl.rollout import ScoringPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 
+from precision_tolerance import RUN_PRECISION, assert_close, tolerance
+
+pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
+
 
 @pytest.fixture(scope="module")
 def scored():
     model, tokenizer = make_tiny_model(seed=9)
-    scorer = ActionScorer(model, tokenizer, batch_size=8)
+    scorer = ActionScorer(model, tokenizer, batch_size=8, precision=RUN_PRECISION)   # CI runs both
     ds = collect_rollouts(ScoringPolicy(scorer, seed=1), "keydoor", num_episodes=2, num_envs=2, progress=False,
                           max_episode_steps=6)
     # two samples per step; every third step has no feedback at all, some have one empty sample
@@ -54,14 +58,17 @@ def test_icl_scores_equal_direct_scoring(scored):
         row = out[i]
         prompt = with_feedback(row["prompt"], ds[i]["feedback"][0])
         assert FEEDBACK_HEADER in prompt[-1]["content"]
+        # one state alone vs in a chunk of five, packed vs naive: same precision, other batch shapes
         direct = scorer.score([prompt], row["actions"])
-        assert torch.allclose(torch.tensor(row["logprobs_icl"][0]), direct.logprobs[0], atol=1e-5)
-        plain = ActionScorer(scorer.model, scorer.tokenizer, method="naive").score([row["prompt"]], row["actions"])
-        assert torch.allclose(torch.tensor(row["logprobs_base"]), plain.logprobs[0], atol=1e-5)
+        assert_close(torch.tensor(row["logprobs_icl"][0]), direct.logprobs[0], fp32=1e-5)
+        plain = ActionScorer(scorer.model, scorer.tokenizer, method="naive",
+                             precision=scorer.precision).score([row["prompt"]], row["actions"])
+        assert_close(torch.tensor(row["logprobs_base"]), plain.logprobs[0], fp32=1e-5)
         # the token deltas add up to the difference of the taken action's sequence log-probs
         k = row["action_index"]
         diff = direct.sequence_logprobs[0, k] - plain.sequence_logprobs[0, k]
-        assert sum(row["token_delta"][0]) == pytest.approx(diff.item(), abs=1e-4)
+        scale = plain.sequence_logprobs[0, k].abs().item()
+        assert sum(row["token_delta"][0]) == pytest.approx(diff.item(), abs=tolerance(1e-4, scale=scale))
         assert all(z >= -1e-6 for z in row["token_log_z"][0])  # a KL is non-negative
         assert row["completion_ids"] == direct.completion_ids[0][k]
 
@@ -116,7 +123,9 @@ def test_token_teacher_columns_and_vocabulary_teacher(scored):
             per_sample.append(torch.log_softmax(logits, dim=-1))
         expected = torch.log_softmax(torch.stack(per_sample).mean(0), dim=-1)   # normalised geometric mean
         assert teachers[i].dtype == torch.float16 and teachers[i].shape == expected.shape
-        assert torch.allclose(teachers[i].float(), expected, atol=1e-2, rtol=1e-3)
+        # the teacher is stored in float16 (1e-2 absolute on log-probs near -6); in bf16 its chunked
+        # scoring and this one-state scoring round differently too
+        assert torch.allclose(teachers[i].float(), expected, atol=tolerance(1e-2, scale=expected.abs().max()), rtol=1e-3)
     with pytest.raises(ValueError, match="token_level=True"):
         score_with_feedback(ds, scorer, token_level=False, teacher_logprobs=True, progress=False)
 

@@ -1,3 +1,8 @@
+"""ActionScorer. The scorers here are fp32 (the default) unless they say otherwise; the method
+equivalences (packed / cache_copy / naive / kept prompts) run in the test run's precision
+(``RUN_PRECISION``: CI runs them in fp32 and in bf16) with tolerances from
+``precision_tolerance``."""
+
 import math
 
 import pytest
@@ -6,6 +11,10 @@ import torch
 from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import build_conversation, build_messages
 from ricol_trl.scoring import ActionScorer, completion_suffix, encode_prompt
+
+from precision_tolerance import RUN_PRECISION, assert_close, tolerance
+
+pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
 
 ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
 INSTRUCTION = (
@@ -28,12 +37,12 @@ def tiny(request):
     return make_tiny_model(request.param, seed=3)
 
 
-def naive_reference(model, tokenizer, prompt, action):
+def naive_reference(model, tokenizer, prompt, action, precision="fp32"):
     """Score one action the obvious way: the full sequence, no cache, no batching."""
     prompt_ids = encode_prompt(tokenizer, prompt)
     completion = tokenizer(action + completion_suffix(tokenizer), add_special_tokens=False)["input_ids"]
     ids = torch.tensor([prompt_ids + completion])
-    with torch.no_grad():
+    with torch.no_grad(), ActionScorer(model, tokenizer, precision=precision).autocast():
         logits = model(input_ids=ids).logits[0]
     logprobs = torch.log_softmax(logits.float(), -1)
     return sum(logprobs[len(prompt_ids) - 1 + j, t].item() for j, t in enumerate(completion))
@@ -44,23 +53,25 @@ def test_methods_equal_unbatched_reference(tiny, method):
     model, tokenizer = tiny
     # longest first: the scorer sorts by length internally and must return input order
     prompts = make_prompts(5, mission_variety=True)[::-1]
-    scores = ActionScorer(model, tokenizer, method=method, batch_size=3, min_extension=1).score(prompts, ACTIONS)
+    scores = ActionScorer(model, tokenizer, method=method, batch_size=3, min_extension=1,
+                          precision=RUN_PRECISION).score(prompts, ACTIONS)
     for b, prompt in enumerate(prompts):
         for k, action in enumerate(ACTIONS):
-            assert scores.sequence_logprobs[b, k].item() == pytest.approx(naive_reference(model, tokenizer, prompt, action), abs=1e-5)
+            expected = naive_reference(model, tokenizer, prompt, action, RUN_PRECISION)
+            assert scores.sequence_logprobs[b, k].item() == pytest.approx(expected, abs=tolerance(1e-5, scale=abs(expected)))
 
 
 def test_packed_equals_naive_and_renormalises(tiny):
     model, tokenizer = tiny
     prompts = make_prompts(7)
-    packed = ActionScorer(model, tokenizer, method="packed", batch_size=4).score(prompts, ACTIONS)
-    naive = ActionScorer(model, tokenizer, method="naive", batch_size=5).score(prompts, ACTIONS)
-    assert torch.allclose(packed.sequence_logprobs, naive.sequence_logprobs, atol=1e-5)
-    assert torch.allclose(packed.logprobs, naive.logprobs, atol=1e-5)
-    assert torch.allclose(packed.probs.sum(-1), torch.ones(len(prompts)), atol=1e-6)
+    packed = ActionScorer(model, tokenizer, method="packed", batch_size=4, precision=RUN_PRECISION).score(prompts, ACTIONS)
+    naive = ActionScorer(model, tokenizer, method="naive", batch_size=5, precision=RUN_PRECISION).score(prompts, ACTIONS)
+    assert_close(packed.sequence_logprobs, naive.sequence_logprobs, fp32=1e-5)
+    assert_close(packed.logprobs, naive.logprobs, fp32=1e-5)
+    assert torch.allclose(packed.probs.sum(-1), torch.ones(len(prompts)), atol=1e-6)   # renormalised in fp32
     for b in range(len(prompts)):
         for k in range(len(ACTIONS)):
-            assert torch.allclose(packed.token_logprobs[b][k], naive.token_logprobs[b][k], atol=1e-5)
+            assert_close(packed.token_logprobs[b][k], naive.token_logprobs[b][k], fp32=1e-5)
             assert packed.token_logprobs[b][k].sum().item() == pytest.approx(packed.sequence_logprobs[b, k].item(), abs=1e-6)
 
 
@@ -100,8 +111,8 @@ def test_single_prompt_batches_reuse_but_do_not_store_prefix():
 
 def test_kept_prompts_score_growing_conversations_from_their_last_turn(tiny):
     model, tokenizer = tiny
-    scorer = ActionScorer(model, tokenizer, prompt_cache_size=2)
-    reference = ActionScorer(model, tokenizer, method="naive")
+    scorer = ActionScorer(model, tokenizer, prompt_cache_size=2, precision=RUN_PRECISION)
+    reference = ActionScorer(model, tokenizer, method="naive", precision=RUN_PRECISION)
     # two conversations in lockstep, each turn extending the last one's messages
     histories = [[], []]
     for turn in range(3):
@@ -110,10 +121,10 @@ def test_kept_prompts_score_growing_conversations_from_their_last_turn(tiny):
         scores = scorer.score(conversations, ACTIONS)
         forwarded = scorer.stats["tokens_forwarded"] - before
         expected = reference.score(conversations, ACTIONS)
-        assert torch.allclose(scores.sequence_logprobs, expected.sequence_logprobs, atol=1e-5)
+        assert_close(scores.sequence_logprobs, expected.sequence_logprobs, fp32=1e-5)
         for b in range(2):
             for k in range(len(ACTIONS)):
-                assert torch.allclose(scores.token_logprobs[b][k], expected.token_logprobs[b][k], atol=1e-5)
+                assert_close(scores.token_logprobs[b][k], expected.token_logprobs[b][k], fp32=1e-5)
         continuations = 2 * sum(len(scorer.completion_ids(a)) for a in ACTIONS)
         full = sum(len(encode_prompt(tokenizer, c)) for c in conversations)
         if turn:    # only the new turns ran (plus the continuations), not the whole conversations

@@ -12,6 +12,7 @@ import pytest
 import torch
 from peft import LoraConfig, PeftModel
 from launch import launch_two_processes
+from precision_tolerance import assert_close
 from transformers import TrainerCallback
 
 from ricol_trl import RICOLConfig, RICOLTrainer
@@ -21,6 +22,8 @@ from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightRefle
 from ricol_trl.ricl import add_advantages
 from ricol_trl.rollout import RandomPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer, encode_prompt
+
+pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -362,8 +365,10 @@ def test_offline_mode_trains_again_on_a_saved_iteration_with_its_scores(tmp_path
     offline.train()
     again = datasets.load_from_disk(str(tmp_path / "offline/out/trajectories/iteration-0000/rows"))
     assert again["episode_id"] == saved["episode_id"]
+    # Both runs score in RUN_PRECISION ("auto"), but in different batches (the online run's pi is
+    # the rollout's own, scored two environments at a time): tight in fp32, a few bf16 steps in bf16.
     for first, second in zip(saved["train_weights"], again["train_weights"]):
-        assert first == pytest.approx(second, abs=1e-5)
+        assert_close(torch.tensor(first), torch.tensor(second), fp32=1e-5)
 
 
 def test_offline_dataset_with_bad_schema_is_refused(tmp_path):
@@ -750,17 +755,6 @@ def test_held_out_agreement_is_measured_on_fixed_unseen_states(tmp_path):
     assert training  # and none of the held-out prompts is a training prompt's state seed (seeds are disjoint)
     seeds = set(trainer._seeds(0, 2, trainer.args.rollout_seed) + trainer._seeds(1, 2, trainer.args.rollout_seed))
     assert all(trainer.args.eval_seed + trainer.AGREEMENT_SEED_OFFSET + i not in seeds for i in range(10))
-
-
-def test_scoring_precision_auto_follows_the_hardware(monkeypatch):
-    import ricol_trl.models as models
-
-    monkeypatch.setattr(models, "_cpu_flags", lambda: {"avx2", "fma"})
-    assert models.preferred_precision("cpu") == "fp32"
-    monkeypatch.setattr(models, "_cpu_flags", lambda: {"avx2", "avx512f", "avx512_bf16"})
-    assert models.preferred_precision("cpu") == "bf16"
-    monkeypatch.setattr(models, "_cpu_flags", lambda: {"amx_bf16", "amx_tile"})
-    assert models.preferred_precision("cpu") == "bf16"
 
 
 def test_cli_train_expert_ceiling_with_the_action_style_prints_intervals(tmp_path, capsys):

@@ -51,7 +51,7 @@ from ..losses import (
     token_awr_loss,
     token_kl,
 )
-from ..models import CHATML_TEMPLATE, load_model, preferred_precision
+from ..models import CHATML_TEMPLATE, load_model
 from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
@@ -303,12 +303,9 @@ class RICOLTrainer(Trainer):
             callbacks=callbacks,
             optimizers=optimizers,
         )
-        precision = args.scoring_precision
-        if precision == "auto":
-            precision = preferred_precision(self.args.device)
-        self.scorer = ActionScorer(
+        self.scorer = ActionScorer(   # precision "auto" is resolved by the scorer, on the model's device
             self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=precision,
+            batch_size=args.scoring_batch_size, precision=args.scoring_precision,
         )
         self.trajectories_dir = Path(args.output_dir) / "trajectories"
         self._buffer: list[dict] | None = None
@@ -710,7 +707,7 @@ class RICOLTrainer(Trainer):
         was_training = self.model.training
         self.model.eval()
         logps = []
-        with torch.no_grad():
+        with torch.no_grad(), self.scorer.autocast():   # the precision pi_k's log-probs were scored in
             for start in range(0, len(self._fit_rows), 8):
                 chunk = self._fit_rows[start : start + 8]
                 logp, _ = packed_action_logprobs(self.model, [r["prompt_ids"] for r in chunk],

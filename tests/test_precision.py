@@ -1,0 +1,145 @@
+"""What ``"auto"`` precision resolves to, and ``$RICOL_TRL_PRECISION`` forcing it for the whole
+process: the hardware rule, the override's values, and the override reaching every ``"auto"``
+call site (the scorer, the trainer's rollouts, in-context scoring and evaluation, ``ricol-trl
+eval``), checked by the autocast state of the forwards that actually ran."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from peft import LoraConfig
+
+import ricol_trl.scoring as scoring
+from ricol_trl import RICOLConfig, RICOLTrainer
+from ricol_trl.models import make_tiny_model, preferred_precision
+from ricol_trl.reflectors import BabyAIHindsightReflector
+from ricol_trl.scoring import PRECISION_ENV, ActionScorer
+
+pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
+
+ACTIONS = ["turn left", "turn right", "go forward"]
+
+
+def first_layer(model) -> torch.nn.Module:
+    return next(m for name, m in model.named_modules() if name.endswith("layers.0"))
+
+
+def record_forwards(model, phase: dict) -> list[tuple]:
+    """Every forward of ``model``'s first decoder layer: (phase, grad enabled, autocast dtype or None)."""
+    seen: list[tuple] = []
+
+    def hook(module, args):
+        on = torch.is_autocast_enabled("cpu")
+        seen.append((phase.get("name"), torch.is_grad_enabled(), torch.get_autocast_dtype("cpu") if on else None))
+
+    first_layer(model).register_forward_pre_hook(hook)
+    return seen
+
+
+def test_auto_follows_the_hardware(monkeypatch):
+    monkeypatch.delenv(PRECISION_ENV, raising=False)
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: {"avx2", "fma"})
+    assert preferred_precision("cpu") == "fp32"
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: {"avx2", "avx512f", "avx512_bf16"})
+    assert preferred_precision("cpu") == "bf16"
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: {"amx_bf16", "amx_tile"})
+    assert preferred_precision("cpu") == "bf16"
+
+
+@pytest.mark.parametrize("flags", [{"avx2"}, {"avx512_bf16"}])
+@pytest.mark.parametrize("value,expected", [("fp32", "fp32"), ("bf16", "bf16"), (" BF16 ", "bf16"), ("FP32", "fp32")])
+def test_the_environment_variable_forces_auto_whatever_the_hardware(monkeypatch, flags, value, expected):
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: flags)
+    monkeypatch.setenv(PRECISION_ENV, value)
+    assert preferred_precision("cpu") == expected
+
+
+@pytest.mark.parametrize("value", ["", "auto", "AUTO"])
+def test_an_empty_or_auto_variable_leaves_the_choice_to_the_hardware(monkeypatch, value):
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: {"avx512_bf16"})
+    monkeypatch.setenv(PRECISION_ENV, value)
+    assert preferred_precision("cpu") == "bf16"
+    monkeypatch.setattr(scoring, "_cpu_flags", lambda: {"avx2"})
+    assert preferred_precision("cpu") == "fp32"
+
+
+def test_a_bad_value_names_the_variable_and_the_choices(monkeypatch):
+    monkeypatch.setenv(PRECISION_ENV, "fp16")
+    with pytest.raises(ValueError, match=r"RICOL_TRL_PRECISION must be 'fp32', 'bf16' or 'auto'.*'fp16'"):
+        preferred_precision("cpu")
+    model, tokenizer = make_tiny_model()
+    with pytest.raises(ValueError, match="RICOL_TRL_PRECISION"):
+        ActionScorer(model, tokenizer, precision="auto")
+
+
+@pytest.mark.parametrize("forced,dtype", [("fp32", None), ("bf16", torch.bfloat16)])
+def test_the_scorer_resolves_auto_and_runs_its_forwards_in_it(monkeypatch, forced, dtype):
+    monkeypatch.setenv(PRECISION_ENV, forced)
+    model, tokenizer = make_tiny_model()
+    seen = record_forwards(model, {})
+    scorer = ActionScorer(model, tokenizer, precision="auto")
+    assert scorer.precision == forced
+    scorer.score([[{"role": "user", "content": "a wall 1 step forward"}]], ACTIONS)
+    assert seen and {entry[2] for entry in seen} == {dtype}
+    # an explicit precision is never overridden
+    assert ActionScorer(model, tokenizer, precision="fp32").precision == "fp32"
+
+
+@pytest.mark.parametrize("forced,dtype", [("fp32", None), ("bf16", torch.bfloat16)])
+def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkeypatch, tmp_path, forced, dtype):
+    import ricol_trl.trainer.ricol_trainer as trainer_module
+
+    monkeypatch.setenv(PRECISION_ENV, forced)
+    phase: dict = {}
+
+    def tagged(name, function):
+        def wrapper(*args, **kwargs):
+            outer = phase.get("name")
+            phase["name"] = outer or name
+            try:
+                return function(*args, **kwargs)
+            finally:
+                phase["name"] = outer
+        return wrapper
+
+    monkeypatch.setattr(trainer_module, "run_rollouts", tagged("rollout", trainer_module.run_rollouts))
+    monkeypatch.setattr(trainer_module, "score_with_feedback", tagged("icl", trainer_module.score_with_feedback))
+    model, tokenizer = make_tiny_model()
+    args = RICOLConfig(output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
+                       max_episode_steps=3, per_device_train_batch_size=2, eval_episodes=2, disable_tqdm=True,
+                       use_cpu=True, seed=0, scoring_precision="auto", icl_scorer="policy", agreement_states=0)
+    trainer = RICOLTrainer(model, args=args, env="babyai/goto", reflector=BabyAIHindsightReflector(),
+                           processing_class=tokenizer, peft_config=LoraConfig(r=4, lora_alpha=8, target_modules="all-linear"))
+    assert trainer.scorer.precision == forced
+    seen = record_forwards(trainer.model, phase)
+    monkeypatch.setattr(trainer, "evaluate", tagged("evaluation", trainer.evaluate))
+    trainer.train()
+    trainer.evaluate()
+    scoring_forwards = [entry for entry in seen if not entry[1]]          # no grad: acting and scoring
+    phases = {entry[0] for entry in scoring_forwards}
+    assert {"rollout", "icl", "evaluation"} <= phases, phases
+    assert {entry[2] for entry in scoring_forwards} == {dtype}, sorted(set(map(str, scoring_forwards)))
+    # the update's own precision is the Trainer's (bf16=False here), not the scorer's
+    assert {entry[2] for entry in seen if entry[1]} == {None}
+
+
+@pytest.mark.parametrize("forced", ["fp32", "bf16"])
+def test_the_override_reaches_ricol_trl_eval_and_its_summary_says_which(monkeypatch, tmp_path, forced):
+    from ricol_trl.cli import main
+
+    monkeypatch.setenv(PRECISION_ENV, forced)
+    used = []
+    original = ActionScorer.autocast
+
+    def spy(self):
+        used.append(self.precision)
+        return original(self)
+
+    monkeypatch.setattr(ActionScorer, "autocast", spy)
+    out = tmp_path / "eval"
+    assert main(["eval", "--model", "tiny", "--episodes", "2", "--num-envs", "2", "--max-episode-steps", "3",
+                 "--output-dir", str(out), "--no-progress"]) == 0
+    assert json.loads((out / "summary.json").read_text())["precision"] == forced
+    assert used and set(used) == {forced}
