@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import datasets
 
@@ -51,6 +51,7 @@ __all__ = [
     "validate_trajectories",
     "summarize",
     "success_interval",
+    "seed_interval",
     "replace_columns",
     "episodes",
     "load_trajectories",
@@ -213,6 +214,36 @@ def success_interval(rate: float, episodes: int, z: float = 1.96) -> tuple[float
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# Two-sided 95 % quantiles of Student's t with 1..30 degrees of freedom (standard tables).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def seed_interval(rates: Sequence[float]) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of per-seed success rates and its 95 % Student-t interval
+    over seeds, clipped to [0, 1].
+
+    The unit is the training seed: seeds evaluated on the same episodes are not independent
+    episodes, so pooling S seeds of N episodes into one Wilson interval of S*N episodes
+    understates the spread between training runs. Needs at least two seeds (one seed has no
+    spread: ``ValueError``). Beyond 30 seeds the normal quantile with a first-order t
+    correction is used.
+    """
+    values = [float(r) for r in rates]
+    if len(values) < 2:
+        raise ValueError(f"seed_interval needs at least two seeds' rates, got {len(values)}")
+    if any(not 0.0 <= v <= 1.0 for v in values):
+        raise ValueError(f"rates must lie in [0, 1], got {values}")
+    n = len(values)
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    df = n - 1
+    t = _T975[df - 1] if df <= len(_T975) else 1.96 + (1.96 ** 3 + 1.96) / (4 * df)
+    half = t * sd / math.sqrt(n)
+    return mean, max(0.0, mean - half), min(1.0, mean + half)
 
 
 def load_trajectories(path_or_id: str, split: str = "train", **kwargs: Any) -> datasets.Dataset:

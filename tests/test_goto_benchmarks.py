@@ -140,3 +140,17 @@ def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "work/results").iterdir()} == stamps
     with pytest.raises(SystemExit, match="NAME=VALUE"):
         bench.main(argv[:-1] + ["beta=2"])
+
+
+@pytest.mark.slow
+def test_precision_effect_compares_every_precision_on_the_same_states(tmp_path):
+    out = tmp_path / "precision.json"
+    result = load_benchmark("precision_effect").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
+                                                      "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert result["states"] >= 2 and result["judged_states"] >= 1
+    for name in ("bf16", "bf16_head_fp32"):
+        figures = result[name]
+        assert figures["logp_change_max"] >= figures["logp_change_mean"] > 0   # bf16 rounds: never bit-equal
+        assert 0 < figures["target_tv_to_fp32"] < 1 and 0 <= figures["target_argmax_changed"] <= 1
+        assert figures["seconds"] > 0 and figures["time_ratio_to_fp32"] > 0

@@ -87,11 +87,19 @@ def test_the_scorer_resolves_auto_and_runs_its_forwards_in_it(monkeypatch, force
     assert ActionScorer(model, tokenizer, precision="fp32").precision == "fp32"
 
 
-@pytest.mark.parametrize("forced,dtype", [("fp32", None), ("bf16", torch.bfloat16)])
-def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkeypatch, tmp_path, forced, dtype):
+DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+
+@pytest.mark.parametrize("forced,critic", [("fp32", "fp32"), ("bf16", "fp32"), ("bf16", "auto"), ("fp32", "bf16")])
+def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkeypatch, tmp_path, forced, critic):
+    """Rollouts and evaluation act in scoring_precision="auto" (the override); in-context scoring
+    and pi_k's re-scoring run in critic_precision ("auto" follows the override too)."""
+    import datasets
+
     import ricol_trl.trainer.ricol_trainer as trainer_module
 
     monkeypatch.setenv(PRECISION_ENV, forced)
+    critic_resolved = forced if critic == "auto" else critic
     phase: dict = {}
 
     def tagged(name, function):
@@ -109,20 +117,29 @@ def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkey
     model, tokenizer = make_tiny_model()
     args = RICOLConfig(output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
                        max_episode_steps=3, per_device_train_batch_size=2, eval_episodes=2, disable_tqdm=True,
-                       use_cpu=True, seed=0, scoring_precision="auto", icl_scorer="policy", agreement_states=0)
+                       use_cpu=True, seed=0, scoring_precision="auto", critic_precision=critic)
     trainer = RICOLTrainer(model, args=args, env="babyai/goto", reflector=BabyAIHindsightReflector(),
                            processing_class=tokenizer, peft_config=LoraConfig(r=4, lora_alpha=8, target_modules="all-linear"))
-    assert trainer.scorer.precision == forced
+    assert trainer.icl_scorer == "reference"   # the default critic on adapters: pi_k, then pi and pi' of the base
+    assert trainer.scorer.precision == forced and trainer.critic_scorer.precision == critic_resolved
+    assert (trainer.critic_scorer is trainer.scorer) == (critic_resolved == forced)
     seen = record_forwards(trainer.model, phase)
     monkeypatch.setattr(trainer, "evaluate", tagged("evaluation", trainer.evaluate))
+    monkeypatch.setattr(trainer.critic_scorer, "score", tagged("critic", trainer.critic_scorer.score))
     trainer.train()
     trainer.evaluate()
-    scoring_forwards = [entry for entry in seen if not entry[1]]          # no grad: acting and scoring
-    phases = {entry[0] for entry in scoring_forwards}
-    assert {"rollout", "icl", "evaluation"} <= phases, phases
-    assert {entry[2] for entry in scoring_forwards} == {dtype}, sorted(set(map(str, scoring_forwards)))
+    by_phase: dict = {}
+    for name, grad, dtype in seen:
+        if not grad:   # no grad: acting and scoring
+            by_phase.setdefault(name, set()).add(dtype)
+    assert by_phase["rollout"] == by_phase["evaluation"] == {DTYPES[forced]}
+    assert by_phase["icl"] == {DTYPES[critic_resolved]}
+    assert by_phase["critic"] == {DTYPES[critic_resolved]}   # pi_k scored by the critic (outside a rollout)
     # the update's own precision is the Trainer's (bf16=False here), not the scorer's
-    assert {entry[2] for entry in seen if entry[1]} == {None}
+    assert {dtype for _, grad, dtype in seen if grad} == {None}
+    rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
+    reused = [p == a[: len(p)] for p, a in zip(rows["logprobs_policy"], rows["action_logprobs"])]
+    assert all(reused) == (critic_resolved == forced)   # pi_k is the rollout's only in the same precision
 
 
 @pytest.mark.parametrize("forced", ["fp32", "bf16"])

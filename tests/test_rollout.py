@@ -320,3 +320,20 @@ def test_conversation_prompts_grow_and_decisions_come_back(tiny):
     assert run_rollouts(policy, "keydoor", num_episodes=1, progress=False).decisions == {}   # only when asked
     with pytest.raises(ValueError, match="no feedback_fn"):
         run_rollouts(policy, "keydoor", num_episodes=1, conversation=True, feedback_fn=lambda c: "x", progress=False)
+
+
+def test_seed_interval_is_the_t_interval_of_the_seed_means():
+    from ricol_trl.trajectories import seed_interval
+
+    mean, low, high = seed_interval([0.4, 0.5, 0.6])   # sd 0.1, t(2) = 4.303
+    assert mean == pytest.approx(0.5) and high - mean == pytest.approx(4.303 * 0.1 / 3 ** 0.5, abs=1e-9)
+    assert mean - low == pytest.approx(high - mean)
+    mean, low, high = seed_interval([0.2, 0.4, 0.6, 0.8, 0.5])   # t(4) = 2.776 is wider than the normal 1.96
+    sd = (sum((x - 0.5) ** 2 for x in [0.2, 0.4, 0.6, 0.8, 0.5]) / 4) ** 0.5
+    assert high - mean == pytest.approx(2.776 * sd / 5 ** 0.5, abs=1e-9)
+    assert seed_interval([0.45] * 5) == pytest.approx((0.45, 0.45, 0.45))   # no spread between seeds
+    assert seed_interval([0.0, 0.0, 1.0])[1] == 0.0                           # clipped to [0, 1]
+    with pytest.raises(ValueError, match="at least two seeds"):
+        seed_interval([0.5])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        seed_interval([0.5, 45.0])   # a percentage, not a rate

@@ -307,6 +307,14 @@ class RICOLTrainer(Trainer):
             self.model, processing_class, temperature=args.rollout_temperature,
             batch_size=args.scoring_batch_size, precision=args.scoring_precision,
         )
+        #: the scorer of the target's forwards (in-context scoring, pi_k): the acting scorer when
+        #: the two precisions agree, else a second one on the same model
+        self.critic_scorer = ActionScorer(
+            self.model, processing_class, temperature=args.rollout_temperature,
+            batch_size=args.scoring_batch_size, precision=args.critic_precision,
+        )
+        if self.critic_scorer.precision == self.scorer.precision:
+            self.critic_scorer = self.scorer
         self.trajectories_dir = Path(args.output_dir) / "trajectories"
         self._buffer: list[dict] | None = None
         self._buffer_iteration: int | None = None
@@ -392,20 +400,24 @@ class RICOLTrainer(Trainer):
         the fault counts (environment failures, NaN fallbacks while acting, rows zeroed)."""
         args = self.args
         self.scorer.clear_cache()  # the weights changed since the last iteration
+        self.critic_scorer.clear_cache()
+        critic = self.critic_scorer
         times = {}
         started = time.perf_counter()
         if self.trajectory_dataset is not None:   # offline: the given trajectories, this rank's share
             data = self.trajectory_dataset
             if args.world_size > 1:
                 data = data.shard(args.world_size, args.process_index, contiguous=True)
-            recorded_policy = False
+            recorded_policy = acted = False
             counts = {"env_failures": 0, "nonfinite_fallbacks": 0}
         else:
             seeds = self._training_seeds(iteration)
             rollout = self._rollout(self.env, seeds, greedy=False, prefix=f"it{iteration:04d}-r{args.process_index}-",
                                     seed=args.seed + 7919 * iteration + args.process_index,
                                     max_episode_steps=args.max_episode_steps)
-            data, recorded_policy = rollout.rows, True
+            # the rollout's log pi is pi_k's only when it was scored in the critic's precision
+            data, acted = rollout.rows, True
+            recorded_policy = critic is self.scorer
             counts = {"env_failures": len(rollout.dropped), "nonfinite_fallbacks": rollout.fallbacks}
         times["time/rollout"] = time.perf_counter() - started
 
@@ -435,19 +447,19 @@ class RICOLTrainer(Trainer):
         if len(data):
             if args.advantage_estimator == "ricl" and self.icl_scorer == "reference":
                 # pi_k as it acted (or scored now, offline), then pi and pi' of the frozen critic
-                policy = data["action_logprobs"] if recorded_policy else self.scorer.score(data["prompt"], data["actions"]).logprobs.tolist()
+                policy = data["action_logprobs"] if recorded_policy else critic.score(data["prompt"], data["actions"]).logprobs.tolist()
                 data = replace_columns(data, {"logprobs_policy": [list(map(float, row[: len(a)])) for row, a in zip(policy, data["actions"])]})
-                self.scorer.clear_cache()
+                critic.clear_cache()
                 with self.model.disable_adapter():
-                    data = score_with_feedback(data, self.scorer, feedback_position=args.feedback_position,
+                    data = score_with_feedback(data, critic, feedback_position=args.feedback_position,
                                                token_level=False, progress=not args.disable_tqdm)
-                self.scorer.clear_cache()
+                critic.clear_cache()
             elif args.advantage_estimator == "ricl":
                 # the rollout's recorded log pi is the current policy's: reuse it when the token
                 # terms (which need the base logits) are not wanted
                 reuse = recorded_policy and not token_level
                 data = score_with_feedback(
-                    data, self.scorer, feedback_position=args.feedback_position, token_level=token_level,
+                    data, critic, feedback_position=args.feedback_position, token_level=token_level,
                     progress=not args.disable_tqdm, base_column="action_logprobs" if reuse else None,
                     teacher_logprobs=keep_teacher,
                 )
@@ -458,7 +470,7 @@ class RICOLTrainer(Trainer):
                     raise ValueError("advantage_estimator='expert' needs a reflector that reports optimal_actions "
                                      "(a scripted expert such as BabyAIHindsightReflector); none of this iteration's "
                                      "steps has them")
-                if recorded_policy:   # pi_k as recorded while acting, for the KL metrics
+                if acted:   # pi_k as recorded while acting, for the KL metrics
                     data = replace_columns(data, {"logprobs_base": data["action_logprobs"]})
             else:
                 data = add_advantages(data, args.advantage_estimator, beta=args.beta, baseline=args.monte_carlo_baseline,
@@ -707,7 +719,7 @@ class RICOLTrainer(Trainer):
         was_training = self.model.training
         self.model.eval()
         logps = []
-        with torch.no_grad(), self.scorer.autocast():   # the precision pi_k's log-probs were scored in
+        with torch.no_grad(), self.critic_scorer.autocast():   # the precision pi_k's log-probs were scored in
             for start in range(0, len(self._fit_rows), 8):
                 chunk = self._fit_rows[start : start + 8]
                 logp, _ = packed_action_logprobs(self.model, [r["prompt_ids"] for r in chunk],

@@ -1,0 +1,156 @@
+"""The README main job over several training seeds and precisions, evaluated on a fresh seed block.
+
+Each run is ``ricol-trl train --config examples/train_babyai_goto.yaml`` as written, with only
+``--seed s --rollout_seed 10000*s`` (training seed s plays its own training episodes; seed 0 is the
+README's run) and no evaluation inside the job; each trained adapter is then evaluated greedily by
+``ricol-trl eval --adapter`` on ``--episodes`` episodes of the **test block** (reset seeds from
+``--test-seed``, default 1,000,000: no training, tuning, agreement or earlier evaluation run used
+them) at goto's own 64-step cap. The tuning block of earlier figures (seeds 100,000-100,099, the
+trainer's ``eval_seed``) is the *validation* block and is not used here.
+
+Conditions (what the process's ``"auto"`` resolves to, forced by ``$RICOL_TRL_PRECISION``):
+
+* ``fp32``: everything in fp32 (what a CPU without native bf16 gets);
+* ``bf16``: the policy acts (rollouts, evaluation) in bf16, the critic in fp32 -- the default
+  (``critic_precision="fp32"``) on a CPU with AVX512-BF16/AMX or a GPU;
+* ``bf16_critic_bf16``: everything in bf16 (``--critic_precision auto``), the default before
+  ``critic_precision`` existed.
+
+Runs are resumable (a finished training or evaluation is kept) and can be split between processes
+with ``--shard i/n``. The report gives, per condition, every seed's test success, the mean with
+its seed-level 95 % t-interval (:func:`ricol_trl.trajectories.seed_interval`) beside the pooled
+Wilson interval, the held-out agreement before training, and the time of each run.
+
+    python benchmarks/fresh_block.py --shard 0/2 & python benchmarks/fresh_block.py --shard 1/2   # ~100 min on 2 cores
+    python benchmarks/fresh_block.py --report-only     # the table from what has finished
+    python benchmarks/fresh_block.py --model tiny --seeds 0,1 --episodes 2 --conditions fp32 --workdir /tmp/fb   # smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONDITIONS = {
+    "fp32": ({"RICOL_TRL_PRECISION": "fp32"}, []),
+    "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, []),
+    "bf16_critic_bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--critic_precision", "auto"]),
+}
+
+
+def _run(command: list[str], env_extra: dict, log: Path) -> float:
+    env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"), **env_extra)
+    started = time.perf_counter()
+    with open(log, "a") as handle:
+        subprocess.run(command, env=env, stdout=handle, stderr=subprocess.STDOUT, check=True, cwd=ROOT)
+    return time.perf_counter() - started
+
+
+def run_one(args, condition: str, seed: int) -> None:
+    env_extra, flags = CONDITIONS[condition]
+    run_dir = Path(args.workdir) / condition / f"seed{seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    times_file = run_dir / "times.json"
+    times = json.loads(times_file.read_text()) if times_file.exists() else {}
+    cli = [sys.executable, "-m", "ricol_trl.cli"]
+    if not (run_dir / "summary.json").exists():
+        command = cli + ["train", "--config", args.config, "--output_dir", str(run_dir), "--seed", str(seed),
+                         "--rollout_seed", str(10_000 * seed), "--eval_episodes", "0", "--disable_tqdm", "true",
+                         *(["--model", args.model] if args.model != "default" else []), *flags, *args.train_args]
+        times["train_seconds"] = _run(command, env_extra, run_dir / "train.log")
+        times_file.write_text(json.dumps(times))
+    if not (run_dir / "eval_test" / "summary.json").exists():
+        command = cli + ["eval", "--adapter", str(run_dir), "--episodes", str(args.episodes), "--num-envs",
+                         str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--output-dir",
+                         str(run_dir / "eval_test"), "--no-progress",
+                         *(["--model", args.model] if args.model != "default" else [])]
+        times["eval_seconds"] = _run(command, env_extra, run_dir / "eval.log")
+        times_file.write_text(json.dumps(times))
+    print(f"{condition} seed {seed}: done", flush=True)
+
+
+def report(args) -> dict:
+    from ricol_trl.trajectories import seed_interval, success_interval
+
+    table: dict = {}
+    for condition in args.conditions:
+        seeds = []
+        for seed in args.seeds:
+            run_dir = Path(args.workdir) / condition / f"seed{seed}"
+            test = run_dir / "eval_test" / "summary.json"
+            if not test.exists():
+                continue
+            summary = json.loads((run_dir / "summary.json").read_text())
+            evaluation = json.loads(test.read_text())
+            first = summary["iterations"][0] if summary.get("iterations") else {}
+            times = json.loads((run_dir / "times.json").read_text()) if (run_dir / "times.json").exists() else {}
+            seeds.append({
+                "seed": seed, "test_success": evaluation["success_rate"], "test_episodes": evaluation["episodes"],
+                "test_seeds": evaluation["seeds"], "eval_precision": evaluation.get("precision"),
+                "run_precision": summary.get("precision"),
+                "agreement_argmax_before": first.get("agreement/argmax"),
+                "agreement_p_optimal_before": first.get("agreement/p_optimal"),
+                "training_success": [r.get("success_rate") for r in summary.get("iterations", [])],
+                **{k: round(v, 1) for k, v in times.items()},
+            })
+        entry: dict = {"seeds": seeds}
+        if seeds:
+            rates = [s["test_success"] for s in seeds]
+            episodes = sum(s["test_episodes"] for s in seeds)
+            pooled = sum(r * s["test_episodes"] for r, s in zip(rates, seeds)) / episodes
+            entry["pooled"] = {"rate": pooled, "episodes": episodes, "wilson": list(success_interval(pooled, episodes))}
+            if len(seeds) >= 2:
+                mean, low, high = seed_interval(rates)
+                entry["seed_mean"] = {"rate": mean, "t_interval": [low, high], "n_seeds": len(seeds)}
+        table[condition] = entry
+    result = {
+        "config": args.config, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
+        "validation_block": [100_000, 100_099], "training_seeds": "rollout_seed = 10000 * seed",
+        "command": "python benchmarks/fresh_block.py " + " ".join(args.argv), "conditions": table,
+    }
+    if args.output:
+        Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.output).write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv=None) -> dict:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", default="examples/train_babyai_goto.yaml")
+    parser.add_argument("--model", default="default")
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--seeds", default="0,1,2,3,4")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--test-seed", type=int, default=1_000_000)
+    parser.add_argument("--workdir", default="outputs/fresh_block")
+    parser.add_argument("--output", default="docs/benchmarks/goto_fresh_block.json")
+    parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (seed, condition) pair from the i-th")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--train-arg", dest="train_args", action="append", default=[],
+                        help="an extra ricol-trl train flag (repeatable; e.g. --train-arg=--num_iterations --train-arg=1)")
+    args = parser.parse_args(argv)
+    args.argv = argv
+    args.conditions = [c for c in args.conditions.split(",") if c]
+    unknown = set(args.conditions) - set(CONDITIONS)
+    if unknown:
+        parser.error(f"unknown conditions {sorted(unknown)}; choose from {sorted(CONDITIONS)}")
+    args.seeds = [int(s) for s in args.seeds.split(",") if s]
+    index, count = (int(x) for x in args.shard.split("/"))
+    if not args.report_only:
+        pairs = [(c, s) for s in args.seeds for c in args.conditions]   # seed-major: conditions advance together
+        for c, s in pairs[index::count]:
+            run_one(args, c, s)
+    result = report(args)
+    print(json.dumps({c: {k: v for k, v in e.items() if k != "seeds"} for c, e in result["conditions"].items()}, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
