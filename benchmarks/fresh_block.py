@@ -11,10 +11,13 @@ trainer's ``eval_seed``) is the *validation* block and is not used here.
 Conditions (what the process's ``"auto"`` resolves to, forced by ``$RICOL_TRL_PRECISION``):
 
 * ``fp32``: everything in fp32 (what a CPU without native bf16 gets);
-* ``bf16``: the policy acts (rollouts, evaluation) in bf16, the critic in fp32 -- the default
-  (``critic_precision="fp32"``) on a CPU with AVX512-BF16/AMX or a GPU;
-* ``bf16_critic_bf16``: everything in bf16 (``--critic_precision auto``), the default before
-  ``critic_precision`` existed.
+* ``bf16``: rollouts, in-context scoring and evaluation in bf16, the update in fp32 (the Trainer's
+  default ``bf16=False``): what ``"auto"`` gives on a CPU with AVX512-BF16/AMX or a GPU;
+* ``bf16_update_bf16``: the same with the update autocast to bf16 too (``--bf16 true``), so the
+  policy is trained in the precision it acts in.
+
+Every adapter is evaluated on the test block in each of ``--eval-precisions`` (default both), so
+the precision a policy was trained in and the one it acts in are separated.
 
 Runs are resumable (a finished training or evaluation is kept) and can be split between processes
 with ``--shard i/n``. The report gives, per condition, every seed's test success, the mean with
@@ -40,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONDITIONS = {
     "fp32": ({"RICOL_TRL_PRECISION": "fp32"}, []),
     "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, []),
-    "bf16_critic_bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--critic_precision", "auto"]),
+    "bf16_update_bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--bf16", "true", "--use_cpu", "true"]),
 }
 
 
@@ -65,12 +68,15 @@ def run_one(args, condition: str, seed: int) -> None:
                          *(["--model", args.model] if args.model != "default" else []), *flags, *args.train_args]
         times["train_seconds"] = _run(command, env_extra, run_dir / "train.log")
         times_file.write_text(json.dumps(times))
-    if not (run_dir / "eval_test" / "summary.json").exists():
+    for precision in args.eval_precisions:
+        out = run_dir / f"eval_test_{precision}"
+        if (out / "summary.json").exists():
+            continue
         command = cli + ["eval", "--adapter", str(run_dir), "--episodes", str(args.episodes), "--num-envs",
-                         str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--output-dir",
-                         str(run_dir / "eval_test"), "--no-progress",
+                         str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--output-dir", str(out),
+                         "--no-progress", "--precision", precision,
                          *(["--model", args.model] if args.model != "default" else [])]
-        times["eval_seconds"] = _run(command, env_extra, run_dir / "eval.log")
+        times[f"eval_{precision}_seconds"] = _run(command, env_extra, run_dir / "eval.log")
         times_file.write_text(json.dumps(times))
     print(f"{condition} seed {seed}: done", flush=True)
 
@@ -83,16 +89,16 @@ def report(args) -> dict:
         seeds = []
         for seed in args.seeds:
             run_dir = Path(args.workdir) / condition / f"seed{seed}"
-            test = run_dir / "eval_test" / "summary.json"
-            if not test.exists():
+            tests = {p: run_dir / f"eval_test_{p}" / "summary.json" for p in args.eval_precisions}
+            if not (run_dir / "summary.json").exists() or not all(t.exists() for t in tests.values()):
                 continue
             summary = json.loads((run_dir / "summary.json").read_text())
-            evaluation = json.loads(test.read_text())
+            evaluations = {p: json.loads(t.read_text()) for p, t in tests.items()}
             first = summary["iterations"][0] if summary.get("iterations") else {}
             times = json.loads((run_dir / "times.json").read_text()) if (run_dir / "times.json").exists() else {}
             seeds.append({
-                "seed": seed, "test_success": evaluation["success_rate"], "test_episodes": evaluation["episodes"],
-                "test_seeds": evaluation["seeds"], "eval_precision": evaluation.get("precision"),
+                "seed": seed, "test_success": {p: e["success_rate"] for p, e in evaluations.items()},
+                "test_episodes": args.episodes, "test_seeds": [args.test_seed, args.test_seed + args.episodes - 1],
                 "run_precision": summary.get("precision"),
                 "agreement_argmax_before": first.get("agreement/argmax"),
                 "agreement_p_optimal_before": first.get("agreement/p_optimal"),
@@ -100,19 +106,20 @@ def report(args) -> dict:
                 **{k: round(v, 1) for k, v in times.items()},
             })
         entry: dict = {"seeds": seeds}
-        if seeds:
-            rates = [s["test_success"] for s in seeds]
-            episodes = sum(s["test_episodes"] for s in seeds)
-            pooled = sum(r * s["test_episodes"] for r, s in zip(rates, seeds)) / episodes
-            entry["pooled"] = {"rate": pooled, "episodes": episodes, "wilson": list(success_interval(pooled, episodes))}
+        for precision in args.eval_precisions if seeds else []:   # one summary per precision it acts in
+            rates = [s["test_success"][precision] for s in seeds]
+            episodes = args.episodes * len(seeds)
+            pooled = sum(rates) / len(rates)
+            figures = {"pooled": {"rate": pooled, "episodes": episodes, "wilson": list(success_interval(pooled, episodes))}}
             if len(seeds) >= 2:
                 mean, low, high = seed_interval(rates)
-                entry["seed_mean"] = {"rate": mean, "t_interval": [low, high], "n_seeds": len(seeds)}
+                figures["seed_mean"] = {"rate": mean, "t_interval": [low, high], "n_seeds": len(seeds)}
+            entry[f"acting_{precision}"] = figures
         table[condition] = entry
     result = {
         "config": args.config, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
         "validation_block": [100_000, 100_099], "training_seeds": "rollout_seed = 10000 * seed",
-        "command": "python benchmarks/fresh_block.py " + " ".join(args.argv), "conditions": table,
+        "command": "python benchmarks/fresh_block.py " + " ".join(args.argv), "note": args.note, "conditions": table,
     }
     if args.output:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
@@ -129,10 +136,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", default="0,1,2,3,4")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--test-seed", type=int, default=1_000_000)
+    parser.add_argument("--eval-precisions", default="fp32,bf16", help="precisions each adapter is evaluated in")
     parser.add_argument("--workdir", default="outputs/fresh_block")
     parser.add_argument("--output", default="docs/benchmarks/goto_fresh_block.json")
     parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (seed, condition) pair from the i-th")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--note", default="", help="how the runs were made, when not all by this command (kept in the report)")
     parser.add_argument("--train-arg", dest="train_args", action="append", default=[],
                         help="an extra ricol-trl train flag (repeatable; e.g. --train-arg=--num_iterations --train-arg=1)")
     args = parser.parse_args(argv)
@@ -142,6 +151,7 @@ def main(argv=None) -> dict:
     if unknown:
         parser.error(f"unknown conditions {sorted(unknown)}; choose from {sorted(CONDITIONS)}")
     args.seeds = [int(s) for s in args.seeds.split(",") if s]
+    args.eval_precisions = [p for p in args.eval_precisions.split(",") if p]
     index, count = (int(x) for x in args.shard.split("/"))
     if not args.report_only:
         pairs = [(c, s) for s in args.seeds for c in args.conditions]   # seed-major: conditions advance together

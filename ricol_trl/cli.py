@@ -115,7 +115,9 @@ class TrainScriptArguments:
 
     model: str = field(default="default", metadata={"help": "'default' (SmolLM2-135M-Instruct, offline), 'tiny', a folder or a Hub id."})
     env: str = field(default="babyai/goto", metadata={"help": "Environment id, or several separated by commas."})
-    reflector: str = field(default="expert", metadata={"help": "'expert' (the scripted hindsight expert of the environment family), "
+    reflector: str = field(default="expert", metadata={"help": "'expert' (the scripted hindsight expert of the environment family, "
+                                                                "on the true state), 'trajectory' (BabyAI only: scripted feedback from "
+                                                                "the episode's text alone, as an LLM reflector would read it), "
                                                                 "'self' (HFReflector with the policy model), 'openai' (OpenAIReflector) or 'none'."})
     reflector_style: str | None = field(default=None, metadata={"help": "Phrasing of reflector='expert' (BabyAI, key-door: "
                                                                         "'brief', 'action' or 'recommend'; default: the reflector's)."})
@@ -135,21 +137,10 @@ class TrainScriptArguments:
 def expert_reflector(env_id: str, style: str | None = None, unseen: str | None = None):
     """The scripted hindsight expert of an environment family (``babyai/*``, ``keydoor*``,
     ``babaisai/*``), in the phrasing ``style`` and (BabyAI) with the out-of-view rule ``unseen``
-    when given."""
-    from .reflectors import BabaIsAIReflector, BabyAIHindsightReflector, KeyDoorHindsightReflector
+    when given: :func:`ricol_trl.reflectors.make_reflector` ``("expert", ...)``."""
+    from .reflectors import make_reflector
 
-    family = env_id.split("/", 1)[0]
-    experts = {"babyai": BabyAIHindsightReflector, "keydoor": KeyDoorHindsightReflector, "babaisai": BabaIsAIReflector}
-    if family not in experts:
-        raise ValueError(f"no scripted expert for {env_id!r} (experts: {sorted(experts)}); use --reflector self or openai")
-    options = {} if style is None else {"style": style}
-    if style is not None and family == "babaisai":
-        raise ValueError("the BabaIsAI expert has a single phrasing: leave reflector_style unset")
-    if unseen is not None:
-        if family != "babyai":
-            raise ValueError(f"reflector_unseen applies to the BabyAI expert only, not to {env_id!r}: leave it unset")
-        options["unseen"] = unseen
-    return experts[family](**options)
+    return make_reflector("expert", env_id, style=style, unseen=unseen)
 
 
 def train_parser():
@@ -262,8 +253,14 @@ def run_train(argv: Sequence[str]) -> dict:
     envs = [e.strip() for e in script.env.split(",") if e.strip()]
     reflector = None
     if config.advantage_estimator in ("ricl", "expert") and script.reflector != "none":
-        if script.reflector == "expert":
-            reflector = expert_reflector(envs[0], script.reflector_style, script.reflector_unseen)
+        if script.reflector in ("expert", "trajectory"):
+            from .reflectors import make_reflector
+
+            # the expert serves the first environment's family (as ever); the trajectory reflector
+            # must read every environment, or the others' steps would silently get no feedback
+            checked = envs if script.reflector == "trajectory" else envs[:1]
+            reflector = [make_reflector(script.reflector, env_id, style=script.reflector_style,
+                                        unseen=script.reflector_unseen) for env_id in checked][0]
         elif script.reflector == "openai":
             from .reflectors import OpenAIReflector
 
@@ -271,7 +268,7 @@ def run_train(argv: Sequence[str]) -> dict:
                 raise SystemExit("ricol-trl train: --reflector openai needs --reflector_model")
             reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url)
         elif script.reflector != "self":
-            raise SystemExit(f"ricol-trl train: --reflector must be expert, self, openai or none, got {script.reflector!r}")
+            raise SystemExit(f"ricol-trl train: --reflector must be expert, trajectory, self, openai or none, got {script.reflector!r}")
     if script.feedback_accuracy is not None and reflector is not None:
         from .reflectors import NoisyReflector
 

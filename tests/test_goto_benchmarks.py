@@ -154,3 +154,24 @@ def test_precision_effect_compares_every_precision_on_the_same_states(tmp_path):
         assert figures["logp_change_max"] >= figures["logp_change_mean"] > 0   # bf16 rounds: never bit-equal
         assert 0 < figures["target_tv_to_fp32"] < 1 and 0 <= figures["target_argmax_changed"] <= 1
         assert figures["seconds"] > 0 and figures["time_ratio_to_fp32"] > 0
+
+
+@pytest.mark.slow
+def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
+    bench = load_benchmark("fresh_block")
+    argv = ["--model", "tiny", "--seeds", "3", "--episodes", "2", "--conditions", "bf16", "--workdir", str(tmp_path / "w"),
+            "--output", str(tmp_path / "report.json")]
+    argv += [f"--train-arg={flag}" for flag in ("--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2",
+                                               "--max_episode_steps", "3", "--agreement_states", "4")]
+    result = bench.main(argv)
+    (run,) = result["conditions"]["bf16"]["seeds"]
+    assert run["seed"] == 3 and run["test_seeds"] == [1_000_000, 1_000_001]
+    assert run["run_precision"] == {"acting": "bf16", "critic": "bf16"}   # RICOL_TRL_PRECISION=bf16 reached the run
+    assert set(run["test_success"]) == {"fp32", "bf16"} and run["training_success"] and run["train_seconds"] > 0
+    for precision in ("fp32", "bf16"):
+        summary = json.loads((tmp_path / f"w/bf16/seed3/eval_test_{precision}/summary.json").read_text())
+        assert summary["precision"] == precision and summary["seeds"] == [1_000_000, 1_000_001]
+    stamp = (tmp_path / "w/bf16/seed3/summary.json").stat().st_mtime
+    again = bench.main(argv)   # finished runs are kept, not trained again
+    assert (tmp_path / "w/bf16/seed3/summary.json").stat().st_mtime == stamp
+    assert again["conditions"] == result["conditions"]

@@ -179,13 +179,11 @@ class RICOLConfig(TrainingArguments):
             AVX512-BF16 or AMX), fp32 elsewhere (:func:`ricol_trl.models.preferred_precision`;
             ``$RICOL_TRL_PRECISION`` forces it). The precision the policy acts in: rollouts,
             evaluation, the held-out agreement.
-        critic_precision (`str`, defaults to `"fp32"`): the precision of the forwards that define
+        critic_precision (`str`, defaults to `"auto"`): the precision of the forwards that define
             the training target -- in-context scoring (pi and pi') and pi_k in the target --
-            ``"fp32"``, ``"bf16"``, or ``"auto"`` (as above). Where it differs from
-            ``scoring_precision``, pi_k is scored again in it instead of reusing the rollout's
-            log-probs. bf16 forwards move SmolLM2's action log-probs by 0.2 nats on average, about
-            as much as feedback moves them, so fp32 keeps the target the same on every machine
-            (docs/trainer.md: precision).
+            ``"fp32"``, ``"bf16"``, or ``"auto"`` (as above, so by default the same as the
+            policy's). Where it differs from the resolved ``scoring_precision``, pi_k is scored
+            again in it instead of reusing the rollout's log-probs (one more pass).
         save_trajectories (`bool`, defaults to `True`): save every iteration's scored trajectories
             under ``output_dir/trajectories/iteration-XXXX`` (needed to resume without redoing
             rollouts).
@@ -260,7 +258,7 @@ class RICOLConfig(TrainingArguments):
     agreement_states: int = field(default=0, metadata={"help": "Held-out states for the expert-agreement metric (0: off)."})
     scoring_batch_size: int = field(default=16, metadata={"help": "States per scoring forward."})
     scoring_precision: str = field(default="auto", metadata={"help": "'auto', 'fp32' or 'bf16': the precision the policy acts in."})
-    critic_precision: str = field(default="fp32", metadata={"help": "'fp32', 'bf16' or 'auto': the precision of in-context scoring and of pi_k in the target."})
+    critic_precision: str = field(default="auto", metadata={"help": "'fp32', 'bf16' or 'auto': the precision of in-context scoring and of pi_k in the target."})
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
     min_free_disk_mb: float = field(default=100.0, metadata={"help": "Free disk space an iteration needs to start."})
