@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from .durability import durable_replace
-from .scoring import PRECISION_ENV, preferred_precision  # noqa: F401  (re-exported)
+from .scoring import preferred_precision  # noqa: F401  (re-exported: it is in __all__)
 
 __all__ = [
     "DEFAULT_MODEL_NAME",

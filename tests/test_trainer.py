@@ -11,6 +11,7 @@ import datasets
 import pytest
 import torch
 from peft import LoraConfig, PeftModel
+from example_runs import run_example_shrunk
 from launch import launch_two_processes
 from precision_tolerance import assert_close
 from transformers import TrainerCallback
@@ -823,16 +824,5 @@ def test_the_default_critic_is_the_base_model_for_the_target_loss_on_adapters(tm
 
 
 def test_the_readme_main_job_config_runs_as_written(tmp_path, capsys):
-    from ricol_trl.cli import main
-
     # every option of the README's main job is accepted; only the model and the sizes are shrunk here
-    config_file = ROOT / "examples" / "train_babyai_goto.yaml"
-    assert main(["train", "--config", str(config_file), "--model", "tiny", "--output_dir", str(tmp_path / "run"),
-                 "--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2", "--max_episode_steps", "4",
-                 "--eval_episodes", "2", "--agreement_states", "2", "--per_device_train_batch_size", "2",
-                 "--disable_tqdm", "true", "--use_cpu", "true"]) == 0
-    out = capsys.readouterr().out
-    assert "before training: greedy success" in out and "after training : greedy success" in out
-    assert "expert agreement on 2 held-out states" in out
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert [r["iteration"] for r in summary["iterations"]] == [0]
+    run_example_shrunk(ROOT / "examples" / "train_babyai_goto.yaml", tmp_path / "run", capsys)

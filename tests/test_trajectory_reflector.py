@@ -23,6 +23,8 @@ from ricol_trl.reflectors.trajectory import READ_COLUMNS, dead_reckon, parse_mis
 from ricol_trl.rollout import RandomPolicy, collect_rollouts
 from ricol_trl.trajectories import episodes
 
+from example_runs import run_example_shrunk
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "train_babyai_goto_trajectory.yaml"
 
@@ -282,19 +284,9 @@ def test_the_example_config_parses_and_names_the_trajectory_reflector():
 
 
 def test_the_trajectory_example_config_runs_as_written(tmp_path, capsys):
-    from ricol_trl.cli import main
-
-    # every option of the example is accepted; only the model and the sizes are shrunk here
-    assert main(["train", "--config", str(EXAMPLE), "--model", "tiny", "--output_dir", str(tmp_path / "run"),
-                 "--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2", "--max_episode_steps", "6",
-                 "--eval_episodes", "2", "--agreement_states", "2", "--per_device_train_batch_size", "2",
-                 "--disable_tqdm", "true", "--use_cpu", "true"]) == 0
-    out = capsys.readouterr().out
-    assert "before training: greedy success" in out and "after training : greedy success" in out
-    # the held-out agreement is measured against this reflector's own labels
-    assert "expert agreement on 2 held-out states" in out
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert [r["iteration"] for r in summary["iterations"]] == [0]
+    # every option of the example is accepted; only the model and the sizes are shrunk here (the
+    # held-out agreement is then measured against this reflector's own labels)
+    run_example_shrunk(EXAMPLE, tmp_path / "run", capsys, max_episode_steps=6)
     rows = datasets.load_from_disk(str(tmp_path / "run" / "trajectories" / "iteration-0000" / "rows"))
     feedback = [f[0] for f in rows["feedback"]]
     assert any(feedback) and all(f == "" or f.endswith("is the best action here.") for f in feedback)
