@@ -256,11 +256,13 @@ def run_train(argv: Sequence[str]) -> dict:
         if script.reflector in ("expert", "trajectory"):
             from .reflectors import make_reflector
 
+            reflector = make_reflector(script.reflector, envs[0], style=script.reflector_style,
+                                       unseen=script.reflector_unseen)
             # the expert serves the first environment's family (as ever); the trajectory reflector
             # must read every environment, or the others' steps would silently get no feedback
-            checked = envs if script.reflector == "trajectory" else envs[:1]
-            reflector = [make_reflector(script.reflector, env_id, style=script.reflector_style,
-                                        unseen=script.reflector_unseen) for env_id in checked][0]
+            if script.reflector == "trajectory":
+                for env_id in envs[1:]:
+                    make_reflector("trajectory", env_id)   # raises for an environment it cannot read
         elif script.reflector == "openai":
             from .reflectors import OpenAIReflector
 

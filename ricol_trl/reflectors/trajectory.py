@@ -45,6 +45,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
+from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, STATE_TO_IDX
+
 from ..envs.babyai import ACTIONS
 from .babyai import PREFERENCE
 from .base import HindsightView, Reflection, Reflector, action_of, stable_json
@@ -70,16 +72,17 @@ READ_COLUMNS = ("episode_id", "step", "mission", "observation", "action", "actio
 
 #: Directions of the reconstructed frame, indexed as minigrid's (``y`` grows southward).
 DIRECTIONS = ("east", "south", "west", "north")
-_DX = (1, 0, -1, 0)
-_DY = (0, 1, 0, -1)
+_DX = tuple(int(v[0]) for v in DIR_TO_VEC)   # minigrid's own direction vectors, as the env uses
+_DY = tuple(int(v[1]) for v in DIR_TO_VEC)
 _NORTH = 3
 #: How far the agent sees: 6 cells ahead, 3 to each side (BabyAI's 7x7 egocentric view).
 _SEE_FORWARD, _SEE_SIDE = 6, 3
 
-_COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
+# the words the environment writes come from minigrid's names (ricol_trl.envs.babyai.describe)
+_COLORS = tuple(COLOR_TO_IDX)
 _TYPES = ("key", "ball", "box", "door")
 _CARRIABLE = ("key", "ball", "box")
-_DOOR_STATES = ("open", "closed", "locked")
+_DOOR_STATES = tuple(STATE_TO_IDX)
 
 # "a wall 2 steps forward"; "a red ball 1 step left and 3 steps forward"; "a locked grey door 2 steps right"
 _WALL_LINE = re.compile(r"^a wall (\d+) steps? (forward|left|right)$")

@@ -176,7 +176,7 @@ class RICOLConfig(TrainingArguments):
             in-context scoring).
         scoring_precision (`str`, defaults to `"auto"`): ``"fp32"``, ``"bf16"``, or ``"auto"``:
             bf16 where the hardware runs it natively (a CUDA GPU with bf16, a CPU with
-            AVX512-BF16 or AMX), fp32 elsewhere (:func:`ricol_trl.models.preferred_precision`;
+            AVX512-BF16 or AMX), fp32 elsewhere (:func:`ricol_trl.scoring.preferred_precision`;
             ``$RICOL_TRL_PRECISION`` forces it). The precision the policy acts in: rollouts,
             evaluation, the held-out agreement.
         critic_precision (`str`, defaults to `"auto"`): the precision of the forwards that define

@@ -55,7 +55,7 @@ from ..models import CHATML_TEMPLATE, load_model
 from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
-from ..scoring import ActionScorer, encode_prompt, token_logprobs
+from ..scoring import ActionScorer, encode_prompt, preferred_precision, token_logprobs
 from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, replace_columns, summarize, validate_trajectories
 from . import reporting, storage
@@ -309,12 +309,12 @@ class RICOLTrainer(Trainer):
         )
         #: the scorer of the target's forwards (in-context scoring, pi_k): the acting scorer when
         #: the two precisions agree, else a second one on the same model
-        self.critic_scorer = ActionScorer(
+        critic_precision = (args.critic_precision if args.critic_precision != "auto"
+                            else preferred_precision(self.scorer.device))
+        self.critic_scorer = self.scorer if critic_precision == self.scorer.precision else ActionScorer(
             self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=args.critic_precision,
+            batch_size=args.scoring_batch_size, precision=critic_precision,
         )
-        if self.critic_scorer.precision == self.scorer.precision:
-            self.critic_scorer = self.scorer
         self.trajectories_dir = Path(args.output_dir) / "trajectories"
         self._buffer: list[dict] | None = None
         self._buffer_iteration: int | None = None
@@ -399,9 +399,10 @@ class RICOLTrainer(Trainer):
         """Collect, reflect, score and weight one iteration's rows; return them, the timings and
         the fault counts (environment failures, NaN fallbacks while acting, rows zeroed)."""
         args = self.args
-        self.scorer.clear_cache()  # the weights changed since the last iteration
-        self.critic_scorer.clear_cache()
         critic = self.critic_scorer
+        self.scorer.clear_cache()  # the weights changed since the last iteration
+        if critic is not self.scorer:
+            critic.clear_cache()
         times = {}
         started = time.perf_counter()
         if self.trajectory_dataset is not None:   # offline: the given trajectories, this rank's share
