@@ -12,7 +12,14 @@ the same fresh adapter and the same seeds, so both collect the same rows:
 * ``ricol`` (the paper's critic, ``icl_scorer="policy"``): the same, but pi is the rollout's own
   record and only pi' (with feedback) is scored: one pass;
 * ``rwr``: rollout, exp(return / beta) weights, one epoch of the token-level AWR loss on the
-  taken action's tokens.
+  taken action's tokens;
+* ``ricol_reference_no_memo`` and ``rwr_no_memo``: the same with ``score_memo_size=0``, every
+  state scored (what an iteration cost before the score memo).
+
+With the memo (the default), a state the same function already scored is read back: the
+rollout's repeated views, and the reference critic's plain prompts, which at this first
+iteration are the rollout's own (the fresh adapter adds zero). Each record carries the memo's
+hits and misses.
 
 The methods alternate (``--repeats`` rounds, the order swapped every round) so both see the same
 machine load, and each phase is read from the iteration's own timings (``time/rollout``,
@@ -40,7 +47,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = ("time/rollout", "time/reflect", "time/score", "time/train")
-METHODS = ("ricol_reference", "ricol", "rwr")
+METHODS = ("ricol_reference", "ricol", "rwr", "ricol_reference_no_memo", "rwr_no_memo")
 
 
 def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
@@ -55,16 +62,18 @@ def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
 
     torch.manual_seed(0)
     model, tokenizer = make_tiny_model(seed=0) if args.model == "tiny" else load_model(None)
+    memo = not method.endswith("_no_memo")
+    method = method.removesuffix("_no_memo")
     ricol = method.startswith("ricol")
-    out = workdir / method
+    out = workdir / f"{method}-{memo}"
     shutil.rmtree(out, ignore_errors=True)
     config = RICOLConfig(
         output_dir=str(out), num_iterations=1, episodes_per_iteration=args.episodes, num_envs=args.episodes,
         max_episode_steps=args.max_steps, history_window=0, epochs_per_iteration=1, per_device_train_batch_size=8,
         learning_rate=1e-3, alpha=1.0, beta=1.0, seed=0, rollout_seed=0, eval_episodes=0, report_to="none",
-        use_cpu=True, disable_tqdm=True, learning_curve=False, scoring_precision="fp32",
+        use_cpu=True, disable_tqdm=True, learning_curve=False, scoring_precision="fp32", critic_precision="fp32",
         advantage_estimator="ricl" if ricol else "rwr", loss_type="target" if ricol else "token_awr",
-        icl_scorer="reference" if method == "ricol_reference" else "policy",
+        icl_scorer="reference" if method == "ricol_reference" else "policy", score_memo_size=200_000 if memo else 0,
     )
     trainer = RICOLTrainer(model, args=config, env="babyai/goto",
                            reflector=BabyAIHindsightReflector(style="action", unseen="search") if ricol else None,
@@ -73,12 +82,14 @@ def one_iteration(method: str, args, workdir: Path) -> tuple[dict, object]:
     trainer.train()
     record = trainer.iteration_records()[0]
     rows = datasets.load_from_disk(str(out / "trajectories" / "iteration-0000" / "rows"))
-    return {phase: float(record.get(phase, 0.0)) for phase in PHASES} | {"rows": len(rows)}, (trainer, rows)
+    return ({phase: float(record.get(phase, 0.0)) for phase in PHASES} | {"rows": len(rows)}
+            | {k: v for k, v in record.items() if k.startswith("score_memo/")}), (trainer, rows)
 
 
 def scoring_forward(trainer, rows) -> float:
     """F: seconds per state of one scoring forward of ``rows`` with a warm prefix cache."""
     scorer = trainer.scorer
+    scorer.memo = None   # F is a forward: nothing read back
     scorer.clear_cache()
     scorer.score(rows["prompt"], rows["actions"])   # fills the prefix cache
     started = time.perf_counter()

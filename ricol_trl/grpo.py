@@ -65,8 +65,16 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
     The rollout is :func:`~ricol_trl.rollout.run_rollouts` with ``conversation=True`` (the prompt
     of every step is :func:`~ricol_trl.prompts.build_conversation` of the episode so far); this
     function lays each episode out as GRPO's one completion. The default scorer keeps each live
-    conversation's KV cache (``prompt_cache_size=num_envs``), so a step runs only the tokens its
-    last turn added; pass ``scorer`` to score otherwise.
+    conversation's KV cache (``prompt_cache_size=num_envs``) in buffers that grow in place
+    (``conversation_cache="in_place"``), so a step runs only the tokens its last turn added (about
+    70 on BabyAI: the observation turn and the action continuations) and copies nothing it holds;
+    pass ``scorer`` to score otherwise.
+
+    Cost: a step's forward is compute-bound -- its new tokens through every layer, and their
+    attention over the whole conversation so far, which grows with the episode. SmolLM2-135M in
+    fp32 on one CPU core takes about 0.6-0.8 s per step at 64-step episodes (0.3-0.4 s of it the
+    new tokens' matrix products), the same with ``conversation_cache="copy"`` to a few percent,
+    and several times more with no kept caches (docs/scoring.md, "Growing conversations").
 
     Returns per episode, in the order of ``seeds``: ``prompt_ids``, ``completion_ids``,
     ``env_mask`` (1 on action tokens), ``logprobs`` (of the sampled action tokens; 0 on

@@ -57,6 +57,7 @@ __all__ = [
     "packed_action_logprobs",
     "completion_token_logits",
     "target_loss",
+    "target_loss_backward",
     "token_awr_loss",
     "self_distill_loss",
     "DISTILLATION_MODES",
@@ -79,62 +80,52 @@ def _checkpointing(model) -> bool:
         getattr(m, "gradient_checkpointing", False) for m in model.modules())
 
 
-def _prefix_cache(model, prefix: Sequence[int], batch: int):
-    """Run the shared ``prefix`` once (batch 1, with gradients when they are enabled) and return a
-    fresh KV cache of it for ``batch`` rows.
+def _shared_prefix(model, prompt_ids: Sequence[Sequence[int]], share_prefix: bool) -> tuple[int, list | None]:
+    """Run the prompts' common prefix once (batch 1, with gradients when they are enabled):
+    ``(its length, its per-layer (keys, values))``, or ``(0, None)`` when it is not shared (turned
+    off, a single prompt, fewer than :data:`MIN_SHARED_PREFIX` tokens, gradient checkpointing).
 
-    The rows attend to expanded views of the one prefix's keys/values, so the backward sums their
-    gradients into the prefix forward: exactly the gradient of B separate prefixes. A new cache per
-    call, as the cache object is updated in place by the forward that reads it."""
-    device = next(model.parameters()).device
-    output = model(input_ids=torch.tensor([list(prefix)], device=device),
-                   position_ids=torch.arange(len(prefix), device=device)[None],
-                   use_cache=True, logits_to_keep=1)   # no prefix position predicts an action: one logit row, unused
-    return expanded_cache([(layer.keys, layer.values) for layer in output_cache(output).layers], batch)
-
-
-def _packed_logits(model, prompt_ids, completions, share_prefix: bool):
-    """Pack each prompt with its continuations and run them: ``(logits [B, P, V], column of each
-    row position in it, predictors, targets)`` (``predictors``/``targets`` of
-    :func:`ricol_trl.scoring.pack_continuations`).
-
-    With ``share_prefix`` the micro-batch's common prefix runs once through the KV cache
-    (:func:`_prefix_cache`) and the rows hold only their tails. ``logits_to_keep`` (a tensor of
-    sequence positions) makes the LM head run on the union of the positions that predict a
-    continuation token rather than on every prompt token, which saves the [B, L, vocabulary]
-    logits of the prompt (most of the memory of a forward with SmolLM2's 49k vocabulary)."""
-    device = next(model.parameters()).device
+    Rows run against expanded views of these keys/values (:func:`ricol_trl.scoring.expanded_cache`),
+    so the backward sums their gradients into the prefix forward: exactly the gradient of B
+    separate prefixes."""
     base = model.module if hasattr(model, "module") else model   # DDP keeps the model in .module
     shared = common_prefix_length(prompt_ids) if share_prefix and len(prompt_ids) > 1 else 0
     if shared < MIN_SHARED_PREFIX or _checkpointing(base):
-        shared = 0
+        return 0, None
+    device = next(model.parameters()).device
+    output = model(input_ids=torch.tensor([list(prompt_ids[0][:shared])], device=device),
+                   position_ids=torch.arange(shared, device=device)[None],
+                   use_cache=True, logits_to_keep=1)   # no prefix position predicts an action: one logit row, unused
+    return shared, [(layer.keys, layer.values) for layer in output_cache(output).layers]
+
+
+def _packed_logits(model, prompt_ids, completions, shared: int = 0, prefix_layers: list | None = None):
+    """Pack each prompt's tail (after the ``shared`` tokens held in ``prefix_layers``) with its
+    continuations and run them: ``(logits [B, P, V], column of each row position in it,
+    predictors, targets)`` (``predictors``/``targets`` of :func:`ricol_trl.scoring.pack_continuations`).
+
+    ``logits_to_keep`` (a tensor of sequence positions) makes the LM head run on the union of the
+    positions that predict a continuation token rather than on every prompt token, which saves the
+    [B, L, vocabulary] logits of the prompt (most of the memory of a forward with SmolLM2's 49k
+    vocabulary)."""
+    device = next(model.parameters()).device
+    base = model.module if hasattr(model, "module") else model
     input_ids, positions, allowed, predictors, targets = pack_continuations(
         [ids[shared:] for ids in prompt_ids], completions, offset=shared)
     keep = sorted({p for per_state in predictors for preds in per_state for p in preds})
     column = {p: j for j, p in enumerate(keep)}
-    cache = {cache_argument(base): _prefix_cache(model, prompt_ids[0][:shared], len(prompt_ids))} if shared else {}
+    cache = {cache_argument(base): expanded_cache(prefix_layers, len(prompt_ids))} if shared else {}
     logits = model(input_ids=input_ids.to(device), attention_mask=attention_mask_for(base, allowed).to(device),
                    position_ids=positions.to(device), use_cache=bool(shared),
                    logits_to_keep=torch.tensor(keep, device=device), **cache).logits
     return logits, column, predictors, targets
 
 
-def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
-                           temperature: float = 1.0, share_prefix: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """``log pi_theta(a|x)`` over each state's action set, with gradients, in one packed forward.
-
-    Args:
-        model: the causal LM (PEFT-wrapped, DDP-wrapped: anything called like one).
-        prompt_ids: B prompts' token ids.
-        action_ids: per prompt, the K_b actions' token ids.
-        temperature: logits are divided by it, as when acting.
-        share_prefix: run the prompts' common prefix once, through a KV cache (same result).
-
-    Returns ``(logprobs [B, K_max], valid [B, K_max])``: renormalised over each action set,
-    ``-inf`` where ``valid`` is False (padding of shorter sets).
-    """
+def _action_logprobs(model, prompt_ids, action_ids, temperature: float, shared: int = 0,
+                     prefix_layers: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`packed_action_logprobs` of rows whose first ``shared`` tokens are in ``prefix_layers``."""
     device = next(model.parameters()).device
-    logits, column, predictors, targets = _packed_logits(model, prompt_ids, action_ids, share_prefix)
+    logits, column, predictors, targets = _packed_logits(model, prompt_ids, action_ids, shared, prefix_layers)
     rows = [b for b, per_state in enumerate(predictors) for preds in per_state for _ in preds]
     cols = [column[p] for per_state in predictors for preds in per_state for p in preds]
     flat_targets = torch.tensor([t for per_state in targets for c in per_state for t in c], device=device)
@@ -152,6 +143,80 @@ def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_id
     return torch.log_softmax(sequence, dim=-1), valid
 
 
+def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
+                           temperature: float = 1.0, share_prefix: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """``log pi_theta(a|x)`` over each state's action set, with gradients, in one packed forward.
+
+    Args:
+        model: the causal LM (PEFT-wrapped, DDP-wrapped: anything called like one).
+        prompt_ids: B prompts' token ids.
+        action_ids: per prompt, the K_b actions' token ids.
+        temperature: logits are divided by it, as when acting.
+        share_prefix: run the prompts' common prefix once, through a KV cache (same result).
+
+    Returns ``(logprobs [B, K_max], valid [B, K_max])``: renormalised over each action set,
+    ``-inf`` where ``valid`` is False (padding of shorter sets).
+    """
+    shared, layers = _shared_prefix(model, prompt_ids, share_prefix)
+    return _action_logprobs(model, prompt_ids, action_ids, temperature, shared, layers)
+
+
+def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
+                         target: Sequence[Sequence[float]], temperature: float = 1.0, chunk_size: int = 2,
+                         scale: float = 1.0) -> torch.Tensor:
+    """The target loss of a micro-batch and its gradient, in chunks of states: same gradient as
+    ``target_loss(packed_action_logprobs(...)).backward()``, a fraction of its memory.
+
+    The micro-batch's common prefix runs once with gradients (:func:`_shared_prefix`); its keys and
+    values are cut from it as leaves. Then each chunk of ``chunk_size`` states runs against them,
+    and its loss (the micro-batch mean's share: ``target_loss`` of the chunk times its size over B)
+    is differentiated at once -- into the trainable parameters and the prefix's keys/values --
+    and its graph freed. Last, the keys' and values' summed gradients go back through the prefix.
+    Only the prefix's graph and one chunk's are alive at a time (the whole micro-batch's
+    otherwise). The gradients are added, times ``scale`` (``1 / gradient_accumulation_steps``),
+    to each trainable parameter's ``.grad``, but only once every chunk's loss is finite: a
+    non-finite loss is returned with no gradient added (the caller skips the micro-batch).
+
+    Returns the micro-batch's loss (detached, unscaled).
+    """
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    params = [p for p in model.parameters() if p.requires_grad]
+    shared, layers = _shared_prefix(model, prompt_ids, share_prefix=True)
+    leaves = [(k.detach().requires_grad_(), v.detach().requires_grad_()) for k, v in layers] if shared else None
+    flat_leaves = [t for pair in leaves for t in pair] if shared else []
+    param_grads = [torch.zeros_like(p) for p in params]
+    leaf_grads = [torch.zeros_like(t) for t in flat_leaves]
+    total = torch.zeros((), device=params[0].device if params else None)
+    n = len(prompt_ids)
+    for start in range(0, n, chunk_size):
+        chunk = slice(start, start + chunk_size)
+        logp, valid = _action_logprobs(model, prompt_ids[chunk], action_ids[chunk], temperature, shared, leaves)
+        weights = torch.zeros_like(logp)
+        for b, row in enumerate(target[chunk]):
+            weights[b, : len(row)] = torch.tensor(row, dtype=logp.dtype)
+        loss = target_loss(logp, weights, valid) * (logp.shape[0] / n)
+        if not torch.isfinite(loss):
+            return loss.detach()
+        grads = torch.autograd.grad(loss * scale, params + flat_leaves, allow_unused=True)
+        for accumulated, grad in zip(param_grads + leaf_grads, grads):
+            if grad is not None:
+                accumulated.add_(grad)
+        total = total + loss.detach()
+    if shared:
+        outputs = [t for pair in layers for t in pair]
+        grads = torch.autograd.grad(outputs, params, grad_outputs=leaf_grads, allow_unused=True)
+        for accumulated, grad in zip(param_grads, grads):
+            if grad is not None:
+                accumulated.add_(grad)
+    for p, grad in zip(params, param_grads):
+        if p.grad is None:
+            p.grad = grad
+        else:
+            p.grad.add_(grad)
+    return total
+
+
 def completion_token_logits(model, prompt_ids: Sequence[Sequence[int]], completion_ids: Sequence[Sequence[int]],
                             temperature: float = 1.0, share_prefix: bool = True,
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -159,7 +224,8 @@ def completion_token_logits(model, prompt_ids: Sequence[Sequence[int]], completi
     mask [B, T])``, from one forward over the prompt + completion rows (one continuation each),
     the prompts' common prefix run once with ``share_prefix`` as in :func:`packed_action_logprobs`."""
     device = next(model.parameters()).device
-    logits, column, predictors, targets = _packed_logits(model, prompt_ids, [[c] for c in completion_ids], share_prefix)
+    shared, layers = _shared_prefix(model, prompt_ids, share_prefix)
+    logits, column, predictors, targets = _packed_logits(model, prompt_ids, [[c] for c in completion_ids], shared, layers)
     width = max(len(c) for c in completion_ids)
     index = torch.zeros(len(completion_ids), width, dtype=torch.long)
     token_targets = torch.zeros(len(completion_ids), width, dtype=torch.long)

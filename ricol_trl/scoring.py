@@ -31,11 +31,16 @@ renormalised over the action set (a distribution over the K actions).
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import inspect
 import math
 import os
+import struct
+from array import array
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 import torch
@@ -43,8 +48,8 @@ import torch
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
     "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
-    "cache_argument", "output_cache", "token_logprobs",
-    "uniform_logprobs", "preferred_precision", "PRECISION_ENV",
+    "cache_argument", "output_cache", "token_logprobs", "conversation_cache", "CONVERSATION_CACHES",
+    "uniform_logprobs", "preferred_precision", "PRECISION_ENV", "ScoreMemo", "FunctionFingerprint",
 ]
 
 SCORING_METHODS = ("packed", "cache_copy", "naive")
@@ -234,6 +239,100 @@ def expanded_cache(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], batch: i
     return cache
 
 
+#: How :class:`ActionScorer` keeps a growing conversation's KV cache (``conversation_cache=``).
+CONVERSATION_CACHES = ("in_place", "copy")
+
+
+@functools.cache
+def _conversation_cache_type() -> type:
+    """The class of :func:`conversation_cache`, defined on first use: importing transformers'
+    cache module costs this module's importers about 0.9 s of start-up on a 2-core CPU."""
+    from transformers.cache_utils import Cache, CacheLayerMixin
+
+    class GrowingLayer(CacheLayerMixin):
+        """One attention layer's keys and values of one conversation: ``[1, kv_heads, capacity,
+        head_dim]`` buffers whose first ``length`` positions are filled.
+
+        ``update`` writes the new keys and values at the next free positions and returns views of
+        the filled part. What is held is copied only when the buffers are full, into ones twice as
+        long, so a conversation of n tokens is copied O(log n) times instead of once per turn."""
+
+        is_sliding = False
+
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            self.length = 0
+
+        def lazy_initialization(self, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
+            self.keys = key_states.new_empty((*key_states.shape[:2], 0, key_states.shape[-1]))
+            self.values = value_states.new_empty((*value_states.shape[:2], 0, value_states.shape[-1]))
+            self.is_initialized = True
+
+        def _reserve(self, needed: int) -> None:
+            capacity = self.keys.shape[-2]
+            if needed <= capacity:
+                return
+            capacity = max(needed, 2 * capacity)
+            for name in ("keys", "values"):
+                held = getattr(self, name)
+                grown = held.new_empty((*held.shape[:2], capacity, held.shape[-1]))
+                grown[:, :, : self.length] = held[:, :, : self.length]
+                setattr(self, name, grown)
+
+        def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
+            if not self.is_initialized:
+                self.lazy_initialization(key_states, value_states)
+            end = self.length + key_states.shape[-2]
+            self._reserve(end)
+            self.keys[:, :, self.length : end] = key_states
+            self.values[:, :, self.length : end] = value_states
+            self.length = end
+            return self.keys[:, :, :end], self.values[:, :, :end]
+
+        def get_seq_length(self) -> int:
+            return self.length
+
+        def get_mask_sizes(self, query_length: int) -> tuple[int, int]:
+            return self.length + query_length, 0
+
+        def get_max_length(self) -> int:
+            return -1
+
+    class ConversationCache(Cache):
+        """The KV cache of one kept conversation, one :class:`GrowingLayer` per attention layer
+        (added as a forward first reaches it). :meth:`truncate` marks only a prefix as held, so
+        the next forward writes over the rest (the positions a turn's action continuations used)."""
+
+        def __init__(self):
+            super().__init__(layer_class_to_replicate=GrowingLayer)
+
+        @property
+        def length(self) -> int:
+            """Positions held (those of the conversation's tokens so far)."""
+            return self.layers[0].length if self.layers else 0
+
+        def truncate(self, length: int) -> None:
+            """Hold only the first ``length`` positions of every layer."""
+            if length > self.length:
+                raise ValueError(f"cannot hold {length} positions of {self.length}")
+            for layer in self.layers:
+                layer.length = length
+
+    return ConversationCache
+
+
+def conversation_cache(prefix: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None):
+    """A cache that a conversation's forwards write in place (a ``transformers`` ``Cache``; batch
+    1), holding a copy of ``prefix``'s per-layer ``(keys, values)`` to start from, if given.
+
+    Its ``update`` returns views of its buffers: use it under ``torch.no_grad()``, as a forward
+    that writes into it overwrites what an earlier graph would need."""
+    cache = _conversation_cache_type()()
+    for index, (keys, values) in enumerate(prefix or ()):
+        cache.update(keys, values, index)
+    return cache
+
+
 def cache_argument(model) -> str:
     """transformers >= 5.x names the KV-cache argument ``cache`` (``past_key_values`` before).
 
@@ -305,6 +404,197 @@ def preferred_precision(device: str | torch.device | None = None) -> str:
     return "fp32"
 
 
+def _lora_parts(model) -> tuple[list, set[int], bool]:
+    """The LoRA layers of a (PEFT) model, the ids of their adapter parameters, and whether an
+    adapter whose ``B`` matrices are all zero leaves the model computing its base function (LoRA
+    only: no other tuner kind, no ``modules_to_save`` copies, no merged weights, no DoRA)."""
+    try:
+        from peft.tuners.lora import LoraLayer
+        from peft.tuners.tuners_utils import BaseTunerLayer
+        from peft.utils import ModulesToSaveWrapper
+    except ImportError:  # peft is a dependency, but keep scoring usable without it
+        return [], set(), False
+    layers = [m for m in model.modules() if isinstance(m, LoraLayer)]
+    ids = {id(p) for m in layers for part in (m.lora_A, m.lora_B, m.lora_embedding_A, m.lora_embedding_B,
+                                               m.lora_magnitude_vector) for p in part.parameters()}
+    others = any(isinstance(m, (ModulesToSaveWrapper, BaseTunerLayer)) and not isinstance(m, LoraLayer)
+                 for m in model.modules())
+    plain_lora = not others and all(not m.merged_adapters and not any(m.lora_variant.values())
+                                    and not any(m.lora_bias.values()) for m in layers)
+    return layers, ids, plain_lora
+
+
+def _hash_tensors(named: Sequence[tuple[str, torch.Tensor]], salt: str = "") -> str:
+    """A digest of tensors' names, shapes, dtypes and bytes (moved to the CPU one at a time).
+    SHA-1 as a content checksum, not for security: it is the fastest in ``hashlib`` here."""
+    digest = hashlib.sha1(salt.encode(), usedforsecurity=False)
+    for name, tensor in named:
+        tensor = tensor.detach()
+        digest.update(f"{name}|{tuple(tensor.shape)}|{tensor.dtype}".encode())
+        digest.update(tensor.cpu().contiguous().reshape(-1).view(torch.uint8).numpy().data)
+    return digest.hexdigest()
+
+
+class FunctionFingerprint:
+    """A content fingerprint of the function a model computes now, as a short string.
+
+    Two calls that return the same string score every prompt the same way, whatever happened in
+    between, in this process or another: it hashes the parameters' bytes. Parameters that train
+    (``requires_grad``) are hashed at every call -- a fused optimizer step changes them without
+    bumping the tensors' version counters -- and frozen ones once, and again only when one of
+    them is modified in place (which bumps its counter). For a PEFT model:
+
+    * with the adapter disabled (``with model.disable_adapter():``), the fingerprint is the base
+      model's (every parameter but the LoRA matrices);
+    * with LoRA active whose ``B`` matrices are all zero -- a freshly initialised adapter, which
+      adds exactly zero -- it is the base's too (so the reference critic finds the scores the
+      rollout of iteration 0 computed);
+    * otherwise the active adapters' names, scalings and matrices are hashed in as well.
+
+    Cost, SmolLM2-135M on a CPU: about 0.3 s for the first call (the frozen base), then about
+    10 ms per call for an r=8 LoRA adapter on every linear layer.
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self._lora_layers, lora_ids, self._plain_lora = _lora_parts(model)
+        named = list(model.named_parameters())
+        self._base = [(n, p) for n, p in named if id(p) not in lora_ids]
+        self._lora = [(n, p) for n, p in named if id(p) in lora_ids]
+        self._frozen: tuple[tuple, str] | None = None   # (version counters, digest) of the frozen base
+
+    def _base_digest(self) -> str:
+        frozen = [(n, p) for n, p in self._base if not p.requires_grad]
+        versions = tuple((n, p._version) for n, p in frozen)
+        if self._frozen is None or self._frozen[0] != versions:
+            self._frozen = (versions, _hash_tensors(frozen))
+        training = [(n, p) for n, p in self._base if p.requires_grad]
+        return self._frozen[1] if not training else _hash_tensors(training, salt=self._frozen[1])
+
+    def __call__(self) -> str:
+        base = self._base_digest()
+        layers = [m for m in self._lora_layers if not m.disable_adapters]
+        if not layers:
+            return base
+        active = tuple(layers[0].active_adapters)
+        if self._plain_lora and not any(_lora_adds_something(m, active) for m in layers):
+            return base
+        states = [(n, p) for n, p in self._lora if any(f".{a}." in n or n.endswith(f".{a}") for a in active)]
+        layout = repr([(active, m.disable_adapters, [m.scaling.get(a) for a in active]) for m in self._lora_layers])
+        return f"{base}+{_hash_tensors(states, salt=layout)}"
+
+
+def _lora_adds_something(layer, active: Sequence[str]) -> bool:
+    """Whether a LoRA layer's active adapters can change its output (a ``B`` matrix not all zero)."""
+    for name in active:
+        for part in (layer.lora_B, layer.lora_embedding_B):
+            if name in part:
+                weight = part[name] if isinstance(part[name], torch.Tensor) else part[name].weight
+                if bool(weight.detach().ne(0).any()):
+                    return True
+    return False
+
+
+class ScoreMemo:
+    """Action scores already computed, looked up instead of computed again.
+
+    An entry is keyed by the scoring function (a :class:`FunctionFingerprint`, the precision and
+    the temperature), the prompt's tokens and the action set's tokens, and holds the per-token
+    log-probabilities of every action (everything :class:`ActionScores` is made of). LRU-bounded
+    by ``max_entries`` (about 150 bytes an entry for six short actions); :meth:`save` and
+    :meth:`load` carry it across processes, which is sound because the keys hash contents, not
+    object identities.
+
+    ``hits`` and ``misses`` count lookups since the memo was made.
+    """
+
+    def __init__(self, max_entries: int = 200_000):
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        self.max_entries = int(max_entries)
+        self._entries: OrderedDict[bytes, bytes] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    @staticmethod
+    def key(function: str, prompt_ids: Sequence[int], completions: Sequence[Sequence[int]]) -> bytes:
+        """The entry key of ``prompt_ids`` scored over ``completions`` by ``function`` (a string
+        naming the scoring function: fingerprint, precision, temperature)."""
+        digest = hashlib.blake2b(function.encode(), digest_size=16)
+        digest.update(array("q", prompt_ids).tobytes())
+        for completion in completions:
+            digest.update(b"|")
+            digest.update(array("q", completion).tobytes())
+        return digest.digest()
+
+    def get(self, key: bytes, lengths: Sequence[int]) -> list[torch.Tensor] | None:
+        """The per-action token log-probs stored under ``key`` (split by the actions' token
+        ``lengths``), or ``None``."""
+        value = self._entries.get(key)
+        if value is None or len(value) != 4 * sum(lengths):
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._entries.move_to_end(key)
+        flat = torch.frombuffer(bytearray(value), dtype=torch.float32)
+        return list(flat.split(list(lengths)))
+
+    def put(self, key: bytes, token_logprobs: Sequence[torch.Tensor]) -> None:
+        """Store one state's per-action token log-probs under ``key``."""
+        self._entries[key] = torch.cat([t.detach().float().cpu().reshape(-1) for t in token_logprobs]).numpy().tobytes()
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
+
+    MAGIC = b"RICOL-TRL score memo 1\n"
+
+    def save(self, path: str | os.PathLike, durable: bool = False) -> None:
+        """Write every entry to ``path`` (through a temporary file: the old file or the new one,
+        never a mix; ``durable`` fsyncs it, for power loss). The file is :attr:`MAGIC`, then per
+        entry its 16-byte key, the 4-byte length of its value and the value (float32 bytes)."""
+        from .durability import durable_replace
+
+        path = Path(path)
+        temporary = path.with_name(path.name + ".tmp")
+        with open(temporary, "wb") as handle:
+            handle.write(self.MAGIC)
+            for key, value in self._entries.items():
+                handle.write(key + struct.pack("<I", len(value)) + value)
+        durable_replace(temporary, path, durable=durable)
+
+    def load(self, path: str | os.PathLike) -> int:
+        """Add the entries saved at ``path`` (as older than the ones held, for the LRU order);
+        returns how many were read. A missing file adds nothing; another file is an error."""
+        path = Path(path)
+        if not path.exists():
+            return 0
+        data = path.read_bytes()
+        if not data.startswith(self.MAGIC):
+            raise ValueError(f"{path} is not a ricol-trl score memo; delete it to start a new one")
+        entries: OrderedDict[bytes, bytes] = OrderedDict()
+        offset = len(self.MAGIC)
+        while offset < len(data):
+            if offset + 20 > len(data):
+                raise ValueError(f"{path} is truncated at byte {offset}; delete it to start a new one")
+            key, (length,) = data[offset : offset + 16], struct.unpack("<I", data[offset + 16 : offset + 20])
+            value = data[offset + 20 : offset + 20 + length]
+            if len(value) != length:
+                raise ValueError(f"{path} is truncated at byte {offset}; delete it to start a new one")
+            entries[key] = value
+            offset += 20 + length
+        read = len(entries)
+        for key, value in self._entries.items():
+            entries[key] = value
+            entries.move_to_end(key)
+        self._entries = entries
+        while len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
+        return read
+
+
 class ActionScorer:
     """Score finite action sets under a causal LM, fast.
 
@@ -330,6 +620,20 @@ class ActionScorer:
             extends. Prompts are scored one at a time in this mode (their kept prefixes differ in
             length). Each kept prompt holds its keys and values in memory: for SmolLM2-135M in
             fp32, 46 KB per token. ``method="packed"`` only.
+        conversation_cache: how a kept prompt's KV cache grows (with ``prompt_cache_size``),
+            see :data:`CONVERSATION_CACHES`. ``"in_place"`` (default): each kept conversation has
+            its own per-layer buffers, and a turn's forward writes its keys and values at the
+            next free positions and attends over the filled part, copying nothing already held
+            (the buffers double when full); memory: up to twice the tokens held, 46 KB each for
+            SmolLM2-135M in fp32 (plus the last turn's action continuations). ``"copy"``: the
+            kept keys and values are copied into a new ``DynamicCache`` every turn and the
+            forward concatenates onto them, two copies of the whole conversation per turn;
+            memory: the tokens held plus those two copies while a forward runs. Both give the
+            same scores (to float rounding).
+        memo: a :class:`ScoreMemo` to read scores from and write them to: a prompt and action set
+            already scored by the same function (same :class:`FunctionFingerprint`, precision and
+            temperature) is looked up instead of run. Used only without ``return_logits``; several
+            scorers (of one model in two precisions) may share one. Default ``None``: off.
     """
 
     def __init__(
@@ -344,6 +648,8 @@ class ActionScorer:
         prefix_cache_size: int = 8,
         min_extension: int = 16,
         prompt_cache_size: int = 0,
+        memo: ScoreMemo | None = None,
+        conversation_cache: str = "in_place",
     ):
         if method not in SCORING_METHODS:
             raise ValueError(f"method must be one of {SCORING_METHODS}, got {method!r}")
@@ -357,6 +663,8 @@ class ActionScorer:
             raise ValueError(f"prompt_cache_size must be >= 0, got {prompt_cache_size}")
         if prompt_cache_size and method != "packed":
             raise ValueError(f"prompt_cache_size needs method='packed', got method={method!r}")
+        if conversation_cache not in CONVERSATION_CACHES:
+            raise ValueError(f"conversation_cache must be one of {CONVERSATION_CACHES}, got {conversation_cache!r}")
         self.model = model
         self.tokenizer = tokenizer
         self.method = method
@@ -367,12 +675,16 @@ class ActionScorer:
         self.prefix_cache_size = prefix_cache_size
         self.min_extension = min_extension
         self.prompt_cache_size = prompt_cache_size
+        self.conversation_cache = conversation_cache
         self._tuner_layers: list | None = None
         self._prefix_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
-        self._prompt_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
+        # kept prompts: per-layer (keys, values) with conversation_cache="copy", a conversation_cache() with "in_place"
+        self._prompt_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]] | object] = OrderedDict()
         self._completion_cache: dict[str, list[int]] = {}
         self._suffix = completion_suffix(tokenizer) if include_end else ""
         self.stats = {"forward_calls": 0, "tokens_forwarded": 0, "prefix_hits": 0, "prefix_misses": 0}
+        self.memo = memo
+        self._fingerprint: FunctionFingerprint | None = None
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -395,12 +707,18 @@ class ActionScorer:
         self._prefix_cache.clear()
         self._prompt_cache.clear()
 
+    PROBE_STRIDE = 257   # trainable values read per cache lookup: 1 in 257
+
     def _weights_version(self) -> tuple:
         """A cheap fingerprint of the function the model computes now.
 
-        Every in-place update (optimizer.step, load_state_dict) bumps a tensor's ``_version``, so
-        their sum changes with the weights; PEFT adapters add which adapters are active and
-        whether they are disabled (``with model.disable_adapter():`` gives the reference policy).
+        Most in-place updates (``load_state_dict``, ``copy_``, a plain optimizer step) bump a
+        tensor's ``_version``, so their sum changes with the weights. A fused optimizer step
+        (``torch.optim.AdamW(fused=True)``, the ``transformers.Trainer`` default on torch >= 2.8)
+        does not, so the trainable parameters also contribute a probe of their values: the sum of
+        every :attr:`PROBE_STRIDE`-th element (an optimizer step moves essentially all of them).
+        PEFT adapters add which adapters are active and whether they are disabled (``with
+        model.disable_adapter():`` gives the reference policy).
         """
         if self._tuner_layers is None:
             try:
@@ -410,7 +728,16 @@ class ActionScorer:
             self._tuner_layers = [m for m in self.model.modules() if isinstance(m, BaseTunerLayer)]
         disabled = sum(bool(m.disable_adapters) for m in self._tuner_layers)
         active = tuple(self._tuner_layers[0].active_adapters) if self._tuner_layers else ()
-        return sum(p._version for p in self.model.parameters()), disabled, active
+        probe = tuple(float(p.detach().reshape(-1)[:: self.PROBE_STRIDE].double().sum())
+                      for p in self.model.parameters() if p.requires_grad)
+        return sum(p._version for p in self.model.parameters()), probe, disabled, active
+
+    def function_fingerprint(self) -> str:
+        """What this scorer computes now, as a string: the model's :class:`FunctionFingerprint`,
+        the precision and the temperature (the memo's notion of "the same function")."""
+        if self._fingerprint is None:
+            self._fingerprint = FunctionFingerprint(self.model)
+        return f"{self._fingerprint()}|{self.precision}|{self.temperature!r}"
 
     def autocast(self):
         """The context this scorer's forwards run in: bf16 autocast on the model's device for
@@ -473,8 +800,21 @@ class ActionScorer:
 
         token_logprobs: list = [None] * len(prompts)
         token_logits: list = [None] * len(prompts)
+        # with a memo, each distinct state of this call is looked up (and, if new, run) once
+        memo_keys, same_as = None, {}
+        if self.memo is not None and not return_logits:
+            function = self.function_fingerprint()
+            memo_keys = [self.memo.key(function, ids, c) for ids, c in zip(prompt_ids, completions)]
+            first: dict[bytes, int] = {}
+            for i, key in enumerate(memo_keys):
+                same_as[i] = first.setdefault(key, i)
+                if same_as[i] == i:
+                    token_logprobs[i] = self.memo.get(key, [len(c) for c in completions[i]])
+                else:
+                    self.memo.hits += 1
+        pending = [i for i in range(len(prompts)) if token_logprobs[i] is None and same_as.get(i, i) == i]
         # Batches of similar length waste less compute on padding; results go back in input order.
-        order = sorted(range(len(prompts)), key=lambda i: len(prompt_ids[i]) + sum(map(len, completions[i])))
+        order = sorted(pending, key=lambda i: len(prompt_ids[i]) + sum(map(len, completions[i])))
         run = {"packed": self._score_packed, "cache_copy": self._score_cache_copy, "naive": self._score_naive}[self.method]
         was_training = self.model.training
         self.model.eval()
@@ -493,6 +833,11 @@ class ActionScorer:
                                 token_logits[i] = [x if k == keep_only[i] else None for k, x in enumerate(lg[j])]
         finally:
             self.model.train(was_training)
+        if memo_keys is not None:
+            for i in pending:
+                self.memo.put(memo_keys[i], token_logprobs[i])
+            for i, j in same_as.items():
+                token_logprobs[i] = token_logprobs[j]
 
         width = max(len(a) for a in action_sets)
         sequence = torch.full((len(prompts), width), float("-inf"))
@@ -618,34 +963,47 @@ class ActionScorer:
 
     _expanded_cache = staticmethod(expanded_cache)   # the name benchmarks/scoring_benchmark.py uses
 
-    def _kept_prompt(self, ids: list[int], version: tuple) -> tuple[int, list | None, tuple | None]:
+    def _kept_prompt(self, ids: list[int], version: tuple) -> tuple[int, list | object | None, tuple | None]:
         """The longest kept prompt of weights ``version`` that ``ids`` starts with: ``(tokens it
-        covers, its KV tensors, its key)``; without one, the shared-prefix cache's best (reused, not
-        stored)."""
+        covers, its KV, its key)``; without one, the shared-prefix cache's best (reused, not
+        stored). The KV is per-layer tensors with ``conversation_cache="copy"``; with
+        ``"in_place"`` it is the kept prompt's own :func:`conversation_cache` holding those tokens
+        (or a new one holding the shared prefix), for the forward to write the new ones into."""
         best_key = None
         for key in self._prompt_cache:
             tokens, key_version = key
             if (key_version == version and len(tokens) <= len(ids) and (best_key is None or len(tokens) > len(best_key[0]))
                     and tuple(ids[: len(tokens)]) == tokens):
                 best_key = key
+        in_place = self.conversation_cache == "in_place"
         if best_key is None:
             shared, layers = self._prefix([ids])
-            return shared, layers, None
+            return shared, (conversation_cache(layers) if in_place else layers), None
         self.stats["prefix_hits"] += 1
         self._prompt_cache.move_to_end(best_key)
         # the prompt's last token runs with its continuations, so at most len(ids) - 1 come from the cache
         shared = min(len(best_key[0]), len(ids) - 1)
-        layers = [(keys[:, :, :shared], values[:, :, :shared]) for keys, values in self._prompt_cache[best_key]]
-        return shared, layers, best_key
+        kept = self._prompt_cache[best_key]
+        if in_place:
+            kept.truncate(shared)
+            return shared, kept, best_key
+        return shared, [(keys[:, :, :shared], values[:, :, :shared]) for keys, values in kept], best_key
 
     def _keep_prompt(self, ids: list[int], cache, extended: tuple | None, version: tuple) -> None:
         """Keep the KV of ``ids`` (the first ``len(ids)`` positions of a packed forward's cache:
-        the prompt comes before its continuations); the kept prompt it extends is dropped."""
+        the prompt comes before its continuations); the kept prompt it extends is dropped. With
+        ``conversation_cache="in_place"`` the forward's cache is the extended prompt's own, which
+        is kept under the new key, holding the prompt's positions only."""
         key = (tuple(ids), version)
-        if key in self._prompt_cache:       # another conversation at the same point already kept it
-            return
         n = len(ids)
-        self._prompt_cache[key] = [(layer.keys[:, :, :n], layer.values[:, :, :n]) for layer in cache.layers]
+        if self.conversation_cache == "in_place":
+            cache.truncate(n)
+            self._prompt_cache[key] = cache
+            self._prompt_cache.move_to_end(key)
+        elif key in self._prompt_cache:       # another conversation at the same point already kept it
+            return
+        else:
+            self._prompt_cache[key] = [(layer.keys[:, :, :n], layer.values[:, :, :n]) for layer in cache.layers]
         if extended is not None and len(extended[0]) < n:
             self._prompt_cache.pop(extended, None)
         while len(self._prompt_cache) > self.prompt_cache_size:
@@ -663,7 +1021,10 @@ class ActionScorer:
             [ids[shared:] for ids in prompt_ids], completions, offset=shared
         )
         mask = attention_mask_for(self.model, allowed)
-        cache = expanded_cache(prefix_layers, batch) if prefix_layers is not None else None
+        if keep and self.conversation_cache == "in_place":
+            cache = prefix_layers       # the conversation's own cache: this forward appends to it
+        else:
+            cache = expanded_cache(prefix_layers, batch) if prefix_layers is not None else None
 
         decoder, head = _decoder_and_head(self.model)
         output = self._call(

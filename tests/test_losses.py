@@ -365,3 +365,40 @@ def test_self_distill_loss_equals_hand_written_divergences():
     assert student.grad[1, 2].abs().max() == 0 and student.grad[0].abs().max() > 0
     with pytest.raises(ValueError, match="reverse KL only"):
         self_distill_loss(student, targets, mask, taken, alpha=0.5)
+
+
+@pytest.mark.parametrize("chunk_size", [1, 3, 8])
+def test_the_chunked_backward_gives_the_one_pass_loss_and_gradients(tiny_lora, chunk_size):
+    model, tokenizer = tiny_lora
+    prompt_ids, action_ids = states(model, tokenizer, n=5)
+    one_pass = target_step(model, prompt_ids, action_ids, share_prefix=True)
+    valid = one_pass[1]
+    target = [row[: len(a)].tolist() for row, a in zip(pi_star(valid), action_ids)]
+    model.zero_grad(set_to_none=True)
+    with recorded_forwards(model) as shapes:
+        loss = losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=chunk_size)
+    # the prefix ran once, then the states in chunks
+    assert shapes[0][0] == 1 and [s[0] for s in shapes[1:]] == [min(chunk_size, 5 - i) for i in range(0, 5, chunk_size)]
+    assert_close(loss, one_pass[2], fp32=1e-5, precision="fp32")   # both computed in fp32 (no autocast)
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            assert_close(p.grad, one_pass[3][name], fp32=1e-5, precision="fp32")
+    assert max(g.abs().max() for g in one_pass[3].values()) > 1e-2     # gradients are not trivially equal
+    # scaled (gradient accumulation) and added to the gradients already there
+    losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=chunk_size, scale=0.5)
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            assert_close(p.grad, 1.5 * one_pass[3][name], fp32=1e-5, precision="fp32")
+
+
+def test_a_non_finite_chunk_adds_no_gradient(tiny_lora):
+    model, tokenizer = tiny_lora
+    prompt_ids, action_ids = states(model, tokenizer, n=4)
+    target = [[1.0 / len(a)] * len(a) for a in action_ids]
+    target[3][0] = float("nan")          # the last chunk's loss is NaN: the first chunks' gradients must not land
+    model.zero_grad(set_to_none=True)
+    loss = losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=2)
+    assert not torch.isfinite(loss)
+    assert all(p.grad is None for p in model.parameters())
+    with pytest.raises(ValueError, match="chunk_size"):
+        losses.target_loss_backward(model, prompt_ids, action_ids, target, chunk_size=0)

@@ -10,7 +10,7 @@ import torch
 
 from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import build_conversation, build_messages
-from ricol_trl.scoring import ActionScorer, completion_suffix, encode_prompt
+from ricol_trl.scoring import CONVERSATION_CACHES, ActionScorer, completion_suffix, conversation_cache, encode_prompt
 
 from precision_tolerance import RUN_PRECISION, assert_close, tolerance
 
@@ -137,9 +137,10 @@ def test_kept_prompts_score_growing_conversations_from_their_last_turn(tiny):
         ActionScorer(model, tokenizer, method="naive", prompt_cache_size=2)
 
 
-def test_kept_prompts_are_invalidated_by_a_weight_change():
+@pytest.mark.parametrize("mode", CONVERSATION_CACHES)
+def test_kept_prompts_are_invalidated_by_a_weight_change(mode):
     model, tokenizer = make_tiny_model(seed=1)
-    scorer = ActionScorer(model, tokenizer, prompt_cache_size=4)
+    scorer = ActionScorer(model, tokenizer, prompt_cache_size=4, conversation_cache=mode)
     first = build_conversation(INSTRUCTION, "a wall 2 steps forward")
     scorer.score([first], ACTIONS)
     with torch.no_grad():
@@ -149,6 +150,62 @@ def test_kept_prompts_are_invalidated_by_a_weight_change():
     scores = scorer.score([longer], ACTIONS)
     expected = ActionScorer(model, tokenizer, method="naive").score([longer], ACTIONS)
     assert torch.allclose(scores.sequence_logprobs, expected.sequence_logprobs, atol=1e-5)
+
+
+def test_in_place_and_copied_conversation_caches_score_like_the_plain_scorer(tiny):
+    model, tokenizer = tiny
+    kept = {mode: ActionScorer(model, tokenizer, prompt_cache_size=2, conversation_cache=mode, precision=RUN_PRECISION)
+            for mode in CONVERSATION_CACHES}
+    plain = ActionScorer(model, tokenizer, precision=RUN_PRECISION)
+    histories = {0: [], 1: []}
+    buffers = set()     # where conversation 0's first-layer keys live, turn after turn
+    for turn in range(5):
+        if turn == 2:   # conversation 1 ends and a new one, 2, takes its place (1's kept cache is evicted)
+            histories = {0: histories[0], 2: []}
+        conversations = {c: build_conversation(INSTRUCTION, f"a wall {turn + c} steps forward", history)
+                         for c, history in histories.items()}
+        expected = plain.score(list(conversations.values()), ACTIONS)
+        for scorer in kept.values():
+            # all live conversations in one call on even turns, one at a time (last first) on odd ones
+            calls = [list(conversations)] if turn % 2 == 0 else [[c] for c in reversed(conversations)]
+            for call in calls:
+                scores = scorer.score([conversations[c] for c in call], ACTIONS)
+                for j, c in enumerate(call):
+                    b = list(conversations).index(c)
+                    assert_close(scores.sequence_logprobs[j], expected.sequence_logprobs[b], fp32=1e-5)
+                    for k in range(len(ACTIONS)):
+                        assert_close(scores.token_logprobs[j][k], expected.token_logprobs[b][k], fp32=1e-5)
+            assert len(scorer._prompt_cache) == 2       # one kept prompt per live conversation
+        ids = encode_prompt(tokenizer, conversations[0])
+        cache = next(v for (tokens, _), v in kept["in_place"]._prompt_cache.items() if tokens == tuple(ids))
+        assert cache.length == len(ids)
+        buffers.add(cache.layers[0].keys.data_ptr())
+        for c in histories:
+            histories[c].append((f"a wall {turn + c} steps forward", ACTIONS[turn]))
+    # both kept modes ran the same tokens (each turn's new ones); in place, the buffers were
+    # replaced only when full (doubling), not every turn
+    assert kept["in_place"].stats["tokens_forwarded"] == kept["copy"].stats["tokens_forwarded"]
+    assert len(buffers) <= 3
+    with pytest.raises(ValueError, match="conversation_cache must be one of"):
+        ActionScorer(model, tokenizer, prompt_cache_size=2, conversation_cache="shared")
+
+
+def test_conversation_cache_grows_in_place_and_keeps_what_it_holds():
+    keys = torch.randn(1, 2, 3, 4)
+    cache = conversation_cache([(keys, -keys)])
+    assert cache.length == 3
+    more = torch.randn(1, 2, 5, 4)
+    held, values = cache.update(more, -more, 0)       # past its capacity: doubled, contents kept
+    assert torch.equal(held, torch.cat([keys, more], dim=2)) and torch.equal(values, -held)
+    capacity, where = cache.layers[0].keys.shape[2], cache.layers[0].keys.data_ptr()
+    assert capacity >= 8
+    cache.truncate(4)               # positions 4.. are free again: the next update writes there
+    last = torch.randn(1, 2, 1, 4)
+    held, _ = cache.update(last, -last, 0)
+    assert torch.equal(held, torch.cat([keys, more[:, :, :1], last], dim=2))
+    assert cache.layers[0].keys.data_ptr() == where and cache.length == 5
+    with pytest.raises(ValueError, match="cannot hold"):
+        cache.truncate(6)
 
 
 def test_temperature_and_per_state_action_sets(tiny):
@@ -264,3 +321,23 @@ def test_one_scorer_follows_adapter_enable_and_disable():
     again = scorer.score(prompts, ACTIONS)
     assert torch.allclose(disabled.sequence_logprobs, base.sequence_logprobs, atol=1e-5)
     assert torch.allclose(again.sequence_logprobs, adapted.sequence_logprobs, atol=1e-6)
+
+
+def test_a_fused_optimizer_step_invalidates_the_cached_prefix():
+    # a fused AdamW step (the transformers Trainer's default) bumps no version counter
+    model, tokenizer = make_tiny_model(seed=1)
+    scorer = ActionScorer(model, tokenizer)
+    batch = [build_conversation(INSTRUCTION, f"a wall {n} steps forward") for n in (2, 3)]
+    scorer.score(batch, ACTIONS)
+    assert scorer.stats["prefix_misses"] == 1   # the shared instruction is cached
+    params = list(model.parameters())
+    versions = [p._version for p in params]
+    optimizer = torch.optim.AdamW(params, lr=0.05, fused=True)
+    for p in params:
+        p.grad = torch.randn_like(p)
+    optimizer.step()
+    assert [p._version for p in params] == versions
+    scores = scorer.score(batch, ACTIONS)
+    assert scorer.stats["prefix_misses"] == 2   # recomputed, not reused
+    expected = ActionScorer(model, tokenizer, method="naive").score(batch, ACTIONS)
+    assert torch.allclose(scores.sequence_logprobs, expected.sequence_logprobs, atol=1e-5)

@@ -826,3 +826,25 @@ def test_the_default_critic_is_the_base_model_for_the_target_loss_on_adapters(tm
 def test_the_readme_main_job_config_runs_as_written(tmp_path, capsys):
     # every option of the README's main job is accepted; only the model and the sizes are shrunk here
     run_example_shrunk(ROOT / "examples" / "train_babyai_goto.yaml", tmp_path / "run", capsys)
+
+
+def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):
+    runs = {}
+    for chunk in (0, 2):
+        trainer = trainer_for(tmp_path / f"chunk{chunk}", per_device_train_batch_size=4, updates_per_iteration=None,
+                              update_chunk_size=chunk)
+        calls = []
+        original = trainer._chunked_training_step
+        trainer._chunked_training_step = lambda model: calls.append(1) or original(model)
+        trainer.train()
+        runs[chunk] = (trainer, len(calls))
+    assert runs[0][1] == 0 and runs[2][1] == runs[2][0].state.global_step > 0
+    one_pass, chunked = runs[0][0], runs[2][0]
+    losses_of = lambda t: [h["weighted_nll"] for h in t.state.log_history if "weighted_nll" in h]  # noqa: E731
+    assert_close(torch.tensor(losses_of(chunked)), torch.tensor(losses_of(one_pass)), fp32=1e-5, precision="fp32")
+    a, _ = split_state(one_pass.model)
+    b, _ = split_state(chunked.model)
+    assert max((a[n] - b[n]).abs().max().item() for n in a) < 1e-4
+    assert max(w.abs().max().item() for n, w in a.items() if "lora_B" in n) > 1e-3   # the adapter did move
+    with pytest.raises(ValueError, match="update_chunk_size"):
+        config(tmp_path, update_chunk_size=-1)

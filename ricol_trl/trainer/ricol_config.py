@@ -135,6 +135,13 @@ class RICOLConfig(TrainingArguments):
             their batch normalisation).
         kl_coef (`float`, defaults to `0.0`): coefficient of KL(pi_theta || pi_ref), the reference
             being the model with its adapter disabled; 0 skips the reference forward.
+        update_chunk_size (`int`, defaults to `2`): ``loss_type="target"``: states per forward and
+            backward inside a micro-batch (:func:`ricol_trl.losses.target_loss_backward`): the
+            micro-batch's shared prefix runs once, its states in chunks of this size, and the
+            gradient is the one pass's (to float rounding) for a fraction of the memory (the README
+            main job's update: 2.0 GB less at 2 than in one pass; docs/trainer.md). ``0`` runs the
+            micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
+            micro-batch runs in one pass.
 
     Parameters of the self-distillation loss (``loss_type="self_distill"``; TRL's ``SDPOConfig``
     names and defaults; the teacher is pi_k with the step's feedback, scored once per iteration):
@@ -184,6 +191,16 @@ class RICOLConfig(TrainingArguments):
             ``"fp32"``, ``"bf16"``, or ``"auto"`` (as above, so by default the same as the
             policy's). Where it differs from the resolved ``scoring_precision``, pi_k is scored
             again in it instead of reusing the rollout's log-probs (one more pass).
+        score_memo_size (`int`, defaults to `200000`): states whose action scores are kept, keyed
+            by the scoring function's content fingerprint, the prompt's tokens and the action
+            set (:class:`ricol_trl.scoring.ScoreMemo`): a state scored again by the same function
+            is read back instead of run -- the frozen reference critic (``icl_scorer="reference"``)
+            on a view seen in an earlier iteration, the same view at another step, and, at the
+            first iteration, the rollout's own scores of the plain prompts (a fresh LoRA adapter
+            adds exactly zero, so the policy is still the base model). Saved as
+            ``output_dir/score_memo-rank<N>.bin`` with every iteration, read back when the trainer
+            starts on that folder (a resume). ``0``
+            turns it off (every state is scored).
         save_trajectories (`bool`, defaults to `True`): save every iteration's scored trajectories
             under ``output_dir/trajectories/iteration-XXXX`` (needed to resume without redoing
             rollouts).
@@ -246,6 +263,7 @@ class RICOLConfig(TrainingArguments):
     loss_type: str = field(default="target", metadata={"help": f"One of {LOSS_TYPES}."})
     awr_clip: float = field(default=20.0, metadata={"help": "Upper clip of per-token AWR weights."})
     kl_coef: float = field(default=0.0, metadata={"help": "Coefficient of KL to the adapter-disabled reference."})
+    update_chunk_size: int = field(default=2, metadata={"help": "States per forward/backward within a target-loss micro-batch (0: one pass)."})
     distillation_mode: str = field(default="sampled_token", metadata={"help": f"self_distill: one of {DISTILLATION_MODES}."})
     distillation_alpha: float = field(default=1.0, metadata={"help": "self_distill: 0 forward KL, 1 reverse KL, between: interpolated."})
     distillation_topk: int | None = field(default=None, metadata={"help": "self_distill: k of distillation_mode='topk_logits'."})
@@ -259,6 +277,7 @@ class RICOLConfig(TrainingArguments):
     scoring_batch_size: int = field(default=16, metadata={"help": "States per scoring forward."})
     scoring_precision: str = field(default="auto", metadata={"help": "'auto', 'fp32' or 'bf16': the precision the policy acts in."})
     critic_precision: str = field(default="auto", metadata={"help": "'fp32', 'bf16' or 'auto': the precision of in-context scoring and of pi_k in the target."})
+    score_memo_size: int = field(default=200_000, metadata={"help": "States whose scores are kept and reused by the same scoring function (0: off)."})
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
     min_free_disk_mb: float = field(default=100.0, metadata={"help": "Free disk space an iteration needs to start."})
@@ -307,6 +326,8 @@ class RICOLConfig(TrainingArguments):
             check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         check(self.updates_per_iteration is None or (isinstance(self.updates_per_iteration, int) and self.updates_per_iteration >= 1),
               f"updates_per_iteration must be None or an integer >= 1, got {self.updates_per_iteration!r}")
+        check(isinstance(self.score_memo_size, int) and self.score_memo_size >= 0,
+              f"score_memo_size must be an integer >= 0 (0 turns the memo off), got {self.score_memo_size!r}")
         check(isinstance(self.eval_every_iterations, int) and self.eval_every_iterations >= 0,
               f"eval_every_iterations must be an integer >= 0, got {self.eval_every_iterations!r}")
         check(isinstance(self.agreement_states, int) and self.agreement_states >= 0,
@@ -332,6 +353,8 @@ class RICOLConfig(TrainingArguments):
               f"rollout_temperature must be > 0, got {self.rollout_temperature!r}")
         check(_number(self.awr_clip) and self.awr_clip > 0, f"awr_clip must be > 0, got {self.awr_clip!r}")
         check(_number(self.kl_coef) and self.kl_coef >= 0, f"kl_coef must be >= 0, got {self.kl_coef!r}")
+        check(isinstance(self.update_chunk_size, int) and self.update_chunk_size >= 0,
+              f"update_chunk_size must be an integer >= 0 (0: the micro-batch in one pass), got {self.update_chunk_size!r}")
         check(self.loss_type in LOSS_TYPES, f"loss_type must be one of {LOSS_TYPES}, got {self.loss_type!r}")
         check(self.advantage_estimator in ADVANTAGE_ESTIMATORS,
               f"advantage_estimator must be one of {ADVANTAGE_ESTIMATORS}, got {self.advantage_estimator!r}")

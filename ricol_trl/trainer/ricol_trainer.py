@@ -36,7 +36,7 @@ from typing import Any
 import datasets
 import torch
 from transformers import PreTrainedModel, Trainer, TrainerCallback, set_seed
-from accelerate.utils import gather_object
+from accelerate.utils import DistributedType, gather_object
 from transformers.trainer_utils import rotate_checkpoints
 
 from ..durability import fsync_file
@@ -48,6 +48,7 @@ from ..losses import (
     reference_model,
     self_distill_loss,
     target_loss,
+    target_loss_backward,
     token_awr_loss,
     token_kl,
 )
@@ -55,7 +56,7 @@ from ..models import CHATML_TEMPLATE, load_model
 from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
-from ..scoring import ActionScorer, encode_prompt, preferred_precision, token_logprobs
+from ..scoring import ActionScorer, ScoreMemo, encode_prompt, preferred_precision, token_logprobs
 from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, replace_columns, summarize, validate_trajectories
 from . import reporting, storage
@@ -303,9 +304,13 @@ class RICOLTrainer(Trainer):
             callbacks=callbacks,
             optimizers=optimizers,
         )
+        #: scores kept across calls, iterations and (saved with the run) resumes: :class:`ScoreMemo`
+        self.score_memo = ScoreMemo(args.score_memo_size) if args.score_memo_size else None
+        if self.score_memo is not None:
+            self.score_memo.load(self._score_memo_path())
         self.scorer = ActionScorer(   # precision "auto" is resolved by the scorer, on the model's device
             self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=args.scoring_precision,
+            batch_size=args.scoring_batch_size, precision=args.scoring_precision, memo=self.score_memo,
         )
         #: the scorer of the target's forwards (in-context scoring, pi_k): the acting scorer when
         #: the two precisions agree, else a second one on the same model
@@ -313,7 +318,7 @@ class RICOLTrainer(Trainer):
                             else preferred_precision(self.scorer.device))
         self.critic_scorer = self.scorer if critic_precision == self.scorer.precision else ActionScorer(
             self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=critic_precision,
+            batch_size=args.scoring_batch_size, precision=critic_precision, memo=self.score_memo,
         )
         self.trajectories_dir = Path(args.output_dir) / "trajectories"
         self._buffer: list[dict] | None = None
@@ -492,9 +497,27 @@ class RICOLTrainer(Trainer):
         return data, times, counts
 
     def _save_iteration(self, iteration: int, data: datasets.Dataset, record: dict) -> None:
-        """:func:`storage.save_iteration` of this process's share of the iteration."""
+        """:func:`storage.save_iteration` of this process's share of the iteration, then the score
+        memo (whose entries a resumed run reads back)."""
         storage.save_iteration(self._iteration_path(iteration), data, record, self._teacher,
                                durable=self.args.durable_saves, iteration=iteration)
+        if self.score_memo is not None:
+            self.score_memo.save(self._score_memo_path(), durable=self.args.durable_saves)
+
+    def _score_memo_path(self) -> Path:
+        return Path(self.args.output_dir) / f"score_memo-rank{self.args.process_index}.bin"
+
+    def _memo_counts(self) -> tuple[int, int]:
+        return (self.score_memo.hits, self.score_memo.misses) if self.score_memo is not None else (0, 0)
+
+    def _memo_metrics(self, before: tuple[int, int]) -> dict[str, float]:
+        """``score_memo/hits``, ``/misses`` and ``/hit_rate`` of the lookups since ``before``
+        (:meth:`_memo_counts`): how many states were read back instead of scored."""
+        if self.score_memo is None:
+            return {}
+        hits, misses = (now - then for now, then in zip(self._memo_counts(), before))
+        return {"score_memo/hits": float(hits), "score_memo/misses": float(misses),
+                "score_memo/hit_rate": hits / (hits + misses) if hits + misses else 0.0}
 
     def _check_free_space(self, iteration: int) -> None:
         """Refuse to start an iteration (before any rollout) when the disk cannot take what it
@@ -561,7 +584,9 @@ class RICOLTrainer(Trainer):
             self._check_free_space(iteration)
             if self.args.agreement_states:   # pi_k, before its rollout
                 agreement = self.expert_agreement()
+            memo_before = self._memo_counts()
             data, times, counts = self._build_iteration(iteration)
+            times.update(self._memo_metrics(memo_before))
         self._buffer = self._rows(data)
         self._fit_rows = self._fit_sample(data)
         if record is None:
@@ -815,7 +840,38 @@ class RICOLTrainer(Trainer):
             self._start_iteration(*self._iteration_at(step))
         elif step >= self._iteration_end:
             self._start_iteration(self._buffer_iteration + 1, self._iteration_end)
+        if self._chunked_update():
+            return self._chunked_training_step(model)
         return super().training_step(model, inputs, num_items_in_batch)
+
+    def _chunked_update(self) -> bool:
+        """Whether this step's micro-batch is trained in chunks (:func:`target_loss_backward`):
+        the target loss without a KL term, in one plain process (no DDP or DeepSpeed, whose
+        gradient hooks expect one backward per forward; no fp16 loss scaler), ``update_chunk_size``
+        below the micro-batch."""
+        args = self.args
+        return (args.loss_type == "target" and args.kl_coef == 0 and bool(self._buffer)
+                and 0 < args.update_chunk_size < args.per_device_train_batch_size
+                and self.accelerator.distributed_type == DistributedType.NO and self.accelerator.scaler is None)
+
+    def _chunked_training_step(self, model) -> torch.Tensor:
+        """One micro-batch of the target loss in chunks of states: the gradient lands in the
+        parameters' ``.grad`` as :meth:`Trainer.training_step`'s backward would put it (divided by
+        the gradient accumulation steps); a non-finite loss adds none (the micro-batch is skipped,
+        and counted, as in :meth:`compute_loss`). Returns the step's loss as the Trainer does."""
+        model.train()
+        rows = self._next_rows()
+        scale = 1.0 / self.current_gradient_accumulation_steps
+        with self.compute_loss_context_manager():
+            loss = target_loss_backward(model, [r["prompt_ids"] for r in rows], [r["action_ids"] for r in rows],
+                                        [r["weights"] for r in rows], self.args.rollout_temperature,
+                                        chunk_size=self.args.update_chunk_size, scale=scale)
+        if not torch.isfinite(loss):
+            self.skipped_nonfinite_steps += 1
+            warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
+            loss = torch.zeros((), device=loss.device)
+        self._record("weighted_nll", loss)
+        return (loss * scale).detach()
 
     def _next_rows(self) -> list[dict]:
         rows = [self._buffer[i] for i in self._micro_batches[self._cursor % len(self._micro_batches)]]
