@@ -125,6 +125,9 @@ class TrainScriptArguments:
                                                                          "object is out of view ('plan' or 'search'; default: the reflector's)."})
     reflector_model: str | None = field(default=None, metadata={"help": "Model name for reflector='openai'."})
     reflector_base_url: str | None = field(default=None, metadata={"help": "Endpoint for reflector='openai' (API key from OPENAI_API_KEY)."})
+    reflector_prompt: str = field(default="default", metadata={"help": "LLM reflectors ('openai', 'self'): 'default' (one request per "
+                                                                     "step, free-text feedback) or 'hindsight' (one request per episode "
+                                                                     "naming each step's best action: HINDSIGHT_TEMPLATE, docs/reflectors.md)."})
     feedback_accuracy: float | None = field(default=None, metadata={"help": "Wrap the reflector in NoisyReflector(accuracy) (section 6.6)."})
     train_dataset: str | None = field(default=None, metadata={"help": "Offline mode: a trajectory dataset folder or Hub id."})
     lora_r: int = field(default=16, metadata={"help": "LoRA rank (0: train the whole model)."})
@@ -141,6 +144,17 @@ def expert_reflector(env_id: str, style: str | None = None, unseen: str | None =
     from .reflectors import make_reflector
 
     return make_reflector("expert", env_id, style=style, unseen=unseen)
+
+
+def _prompt_options(prompt: str) -> dict:
+    """The LLM reflector keywords of ``--reflector_prompt``."""
+    if prompt == "default":
+        return {}
+    if prompt == "hindsight":
+        from .reflectors import HINDSIGHT_TEMPLATE
+
+        return {"prompt_template": HINDSIGHT_TEMPLATE, "mode": "per_episode"}
+    raise SystemExit(f"ricol-trl train: --reflector_prompt must be 'default' or 'hindsight', got {prompt!r}")
 
 
 def train_parser():
@@ -268,7 +282,8 @@ def run_train(argv: Sequence[str]) -> dict:
 
             if not script.reflector_model:
                 raise SystemExit("ricol-trl train: --reflector openai needs --reflector_model")
-            reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url)
+            reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url,
+                                        **_prompt_options(script.reflector_prompt))
         elif script.reflector != "self":
             raise SystemExit(f"ricol-trl train: --reflector must be expert, trajectory, self, openai or none, got {script.reflector!r}")
     if script.feedback_accuracy is not None and reflector is not None:
@@ -294,7 +309,7 @@ def run_train(argv: Sequence[str]) -> dict:
     if script.reflector == "self" and reflector is None and config.advantage_estimator == "ricl":
         from .reflectors import HFReflector
 
-        reflector = HFReflector(model, tokenizer)
+        reflector = HFReflector(model, tokenizer, **_prompt_options(script.reflector_prompt))
     trainer = RICOLTrainer(model, args=config, env=envs if len(envs) > 1 else envs[0], reflector=reflector,
                            train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config)
     trainer.model_id = DEFAULT_MODEL_NAME if script.model == "default" else script.model

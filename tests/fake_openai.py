@@ -8,7 +8,9 @@ same after 1 s; ``"hang"`` after ``hang_seconds``; ``"429"`` answers 429 (``Retr
 ``server.retry_after``, ``"0"`` by default) to the first attempt of every prompt, then ok; ``"500"`` always 500; ``"malformed"`` a cut JSON
 body; ``"close"`` promises a longer body than it sends, then closes the connection; ``"empty"`` an
 empty message; ``"garbage"`` symbols and control characters; ``"huge"`` ~100 000 characters;
-``"answer"`` the text in ``server.answer``.
+``"answer"`` the text in ``server.answer``; ``"model"`` what ``server.respond(messages)`` returns
+(a stand-in model reading the prompt it was sent). With ``server.fail_first = n`` the first ``n``
+attempts of every prompt get HTTP 500 before the mode answers.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ class FakeOpenAI:
         self.hang_seconds = 3.0
         self.retry_after = "0"
         self.answer = ""
+        self.respond = None
+        self.fail_first = 0
         self.requests = []
         self.attempts: dict[str, int] = {}
         self.in_flight = 0
@@ -64,8 +68,8 @@ class FakeOpenAI:
                     if mode == "hang":
                         time.sleep(fake.hang_seconds)
                     length = None
-                    if mode == "500" or (mode == "429" and attempt == 1):
-                        code = 500 if mode == "500" else 429
+                    if mode == "500" or (mode == "429" and attempt == 1) or attempt <= fake.fail_first:
+                        code = 429 if mode == "429" and attempt == 1 else 500
                         payload = json.dumps({"error": {"message": f"echo {self.headers.get('Authorization')}"}}).encode()
                         self.send_response(code)
                         if code == 429:
@@ -86,6 +90,8 @@ class FakeOpenAI:
                             content = HUGE_ANSWER
                         elif mode == "answer":
                             content = fake.answer
+                        elif mode == "model":
+                            content = fake.respond(body["messages"])
                         else:
                             step = prompt.split("At step ")[1].split(" ")[0]
                             content = f"Feedback: at step {step}, go left."

@@ -4,7 +4,9 @@ One protocol (:class:`Reflector`: ``reflect(episodes) -> list[list[Reflection]]`
 :class:`HindsightView` per step) and its implementations:
 
 * :class:`HFReflector` -- a local ``transformers`` model (the policy itself by default) with the
-  editable prompt :data:`DEFAULT_TEMPLATE`;
+  editable prompt :data:`DEFAULT_TEMPLATE`, or :data:`HINDSIGHT_TEMPLATE` (the whole trajectory
+  text, the best action of every step asked for and read back as the trajectory reflector's
+  feedback);
 * :class:`OpenAIReflector` -- any OpenAI-compatible chat-completions endpoint (OpenAI, vLLM) through
   the ``openai`` async client: bounded concurrency, the client's timeouts and retries;
 * :class:`BabyAIHindsightReflector` -- the scripted BabyAI expert (true state + shortest paths),
@@ -39,9 +41,15 @@ from .prompting import (
     DEFAULT_SYSTEM,
     DEFAULT_TEMPLATE,
     DEFAULT_USER,
+    HINDSIGHT_EPISODE_USER,
+    HINDSIGHT_SYSTEM,
+    HINDSIGHT_TEMPLATE,
+    HINDSIGHT_USER,
     PromptedReflector,
     PromptTemplate,
     outcome_text,
+    parse_action,
+    parse_episode_actions,
     parse_episode_feedback,
     parse_feedback,
 )
@@ -65,8 +73,14 @@ __all__ = [
     "DEFAULT_STEP_LINE",
     "DEFAULT_MAX_FUTURE_STEPS",
     "DEFAULT_MAX_FEEDBACK_CHARS",
+    "HINDSIGHT_TEMPLATE",
+    "HINDSIGHT_SYSTEM",
+    "HINDSIGHT_USER",
+    "HINDSIGHT_EPISODE_USER",
     "parse_feedback",
     "parse_episode_feedback",
+    "parse_action",
+    "parse_episode_actions",
     "outcome_text",
     "HFReflector",
     "OpenAIReflector",

@@ -29,7 +29,9 @@ class HFReflector(PromptedReflector):
             (SmolLM2-135M-Instruct, the default policy; loaded on first use).
         tokenizer: its tokenizer (required with a model object; it needs a chat template, else a
             plain ``System: / User: / Assistant:`` layout is used).
-        prompt_template: the prompt (see :data:`~ricol_trl.reflectors.DEFAULT_TEMPLATE`).
+        prompt_template: the prompt (see :data:`~ricol_trl.reflectors.DEFAULT_TEMPLATE`;
+            :data:`~ricol_trl.reflectors.HINDSIGHT_TEMPLATE` asks for the best action of every
+            step, read back as :class:`~ricol_trl.reflectors.BabyAITrajectoryReflector`'s feedback).
         max_new_tokens: answer budget per step (``per_episode`` mode: per step of the episode,
             capped at 4096).
         temperature: sampling temperature; ``0`` decodes greedily (then the reflector is
@@ -46,7 +48,8 @@ class HFReflector(PromptedReflector):
         name: the reflector's name (default ``"hf"``).
 
     The raw generated text (special tokens kept, padding removed) is stored in
-    :attr:`Reflection.raw`; :func:`~ricol_trl.reflectors.parse_feedback` extracts the feedback.
+    :attr:`Reflection.raw`; :func:`~ricol_trl.reflectors.parse_feedback` (with an ``"action"``
+    template :func:`~ricol_trl.reflectors.parse_action`) extracts the feedback.
     """
 
     runs_in_process = False   # a model must not be forked mid-use: with a time limit it runs in a thread

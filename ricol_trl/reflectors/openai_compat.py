@@ -65,7 +65,10 @@ class OpenAIReflector(PromptedReflector):
             ``Authorization`` header is sent when there is none (local servers). The key is never
             logged, stored in :meth:`fingerprint`, shown in ``repr`` or put in an error message.
         api_key_env: the environment variable the key is read from.
-        prompt_template: the prompt, shared with :class:`~ricol_trl.reflectors.HFReflector`.
+        prompt_template: the prompt, shared with :class:`~ricol_trl.reflectors.HFReflector`
+            (:data:`~ricol_trl.reflectors.HINDSIGHT_TEMPLATE` with ``mode="per_episode"``: the
+            whole trajectory text, one request per episode, the best action of every step read
+            back as :class:`~ricol_trl.reflectors.BabyAITrajectoryReflector`'s feedback).
         temperature: sampling temperature (``0``: deterministic, all samples the same).
         max_tokens: answer budget per step.
         max_concurrency: at most this many requests in flight at once.
