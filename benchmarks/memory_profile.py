@@ -111,7 +111,6 @@ def main(argv=None) -> dict:
         memory.wrap(trainer_class, attribute, name)
     for function, name in {"reflect_dataset": "reflect", "score_with_feedback": "scoring"}.items():
         memory.wrap(ricol_trainer, function, name)   # imported by name into the trainer's module
-    cli.map_large_allocations()   # as the ricol-trl command does before training
     started = time.perf_counter()
     with memory:
         summary = cli.run_train(["--config", args.config, "--output_dir", args.output_dir, *passed])

@@ -447,36 +447,9 @@ def run_eval(args: argparse.Namespace) -> dict:
     return summary
 
 
-#: the glibc ``mallopt`` parameter number of ``M_MMAP_THRESHOLD`` (malloc.h)
-_M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD_BYTES = 64 * 1024
-
-
-def map_large_allocations() -> bool:
-    """Fix glibc's mmap threshold at :data:`MMAP_THRESHOLD_BYTES`: every larger block (any tensor of
-    more than 16k floats) is mapped on its own and unmapped when freed, so the resident set follows
-    the live tensors. By default glibc raises the threshold as large blocks are freed (up to 32 MiB),
-    after which an update's freed activations stay in its heap, and the peak grows with them
-    (measured on one micro-batch of the README main job: 2.0 GB of growth with chunks of 2 states,
-    1.4 GB with this; docs/trainer.md). The ``ricol-trl`` command calls it before ``train`` and
-    ``eval``; a ``MALLOC_MMAP_THRESHOLD_`` set in the environment is left to glibc. Returns whether
-    the threshold was set (``False`` without glibc, or when the environment sets it)."""
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_") is not None or not sys.platform.startswith("linux"):
-        return False
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
-    except (OSError, AttributeError):   # not glibc (musl, another libc)
-        return False
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ricol-trl`` command."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] in (["train"], ["eval"]):
-        map_large_allocations()
     if argv[:1] == ["train"]:
         return train_command(argv[1:])
     parser = build_parser()

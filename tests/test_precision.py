@@ -117,7 +117,8 @@ def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkey
     model, tokenizer = make_tiny_model()
     args = RICOLConfig(output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
                        max_episode_steps=3, per_device_train_batch_size=2, eval_episodes=2, disable_tqdm=True,
-                       use_cpu=True, seed=0, scoring_precision="auto", critic_precision=critic)
+                       use_cpu=True, seed=0, scoring_precision="auto", critic_precision=critic,
+                       score_memo_size=0)   # every score runs a forward, whose precision is what is checked
     trainer = RICOLTrainer(model, args=args, env="babyai/goto", reflector=BabyAIHindsightReflector(),
                            processing_class=tokenizer, peft_config=LoraConfig(r=4, lora_alpha=8, target_modules="all-linear"))
     assert trainer.icl_scorer == "reference"   # the default critic on adapters: pi_k, then pi and pi' of the base

@@ -138,24 +138,3 @@ def test_bf16_weights_through_model_init_kwargs(tmp_path):
     dtypes = {p.dtype for n, p in trainer.model.named_parameters() if "lora_" not in n}
     assert dtypes == {torch.bfloat16}
     _train(trainer)
-
-
-def test_the_command_maps_large_allocations_unless_the_environment_says_otherwise(monkeypatch):
-    import os
-    import subprocess
-    import sys
-
-    from ricol_trl import cli
-
-    # the setting is process-wide: try it in a child process
-    code = "from ricol_trl.cli import map_large_allocations as m; print(m())"
-    run = lambda env: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,  # noqa: E731
-                                     env={**os.environ, **env}, check=True).stdout.strip()
-    assert run({}) == ("True" if sys.platform.startswith("linux") else "False")
-    assert run({"MALLOC_MMAP_THRESHOLD_": "131072"}) == "False"    # glibc reads it itself
-    # ricol-trl train and eval set it before anything else
-    calls = []
-    monkeypatch.setattr(cli, "map_large_allocations", lambda: calls.append(1) or True)
-    monkeypatch.setattr(cli, "train_command", lambda argv: 0)
-    assert cli.main(["train", "--config", "x.yaml"]) == 0
-    assert calls == [1]

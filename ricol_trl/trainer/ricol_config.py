@@ -135,12 +135,13 @@ class RICOLConfig(TrainingArguments):
             their batch normalisation).
         kl_coef (`float`, defaults to `0.0`): coefficient of KL(pi_theta || pi_ref), the reference
             being the model with its adapter disabled; 0 skips the reference forward.
-        update_chunk_size (`int`, defaults to `2`): ``loss_type="target"``: states per forward and
+        update_chunk_size (`int`, defaults to `0`): ``loss_type="target"``: states per forward and
             backward inside a micro-batch (:func:`ricol_trl.losses.target_loss_backward`): the
             micro-batch's shared prefix runs once, its states in chunks of this size, and the
-            gradient is the one pass's (to float rounding) for a fraction of the memory (the README
-            main job's update: 2.0 GB less at 2 than in one pass; docs/trainer.md). ``0`` runs the
-            micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
+            gradient is the one pass's (to float rounding) for less memory and a little more time
+            (one micro-batch of 8 states of the README main job: 2.0 GB of resident growth at 2
+            against 3.1-3.5 GB in one pass, 6-17 % slower; docs/trainer.md). ``0`` (default) runs
+            the micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
             micro-batch runs in one pass.
 
     Parameters of the self-distillation loss (``loss_type="self_distill"``; TRL's ``SDPOConfig``
@@ -263,7 +264,7 @@ class RICOLConfig(TrainingArguments):
     loss_type: str = field(default="target", metadata={"help": f"One of {LOSS_TYPES}."})
     awr_clip: float = field(default=20.0, metadata={"help": "Upper clip of per-token AWR weights."})
     kl_coef: float = field(default=0.0, metadata={"help": "Coefficient of KL to the adapter-disabled reference."})
-    update_chunk_size: int = field(default=2, metadata={"help": "States per forward/backward within a target-loss micro-batch (0: one pass)."})
+    update_chunk_size: int = field(default=0, metadata={"help": "States per forward/backward within a target-loss micro-batch (0: one pass)."})
     distillation_mode: str = field(default="sampled_token", metadata={"help": f"self_distill: one of {DISTILLATION_MODES}."})
     distillation_alpha: float = field(default=1.0, metadata={"help": "self_distill: 0 forward KL, 1 reverse KL, between: interpolated."})
     distillation_topk: int | None = field(default=None, metadata={"help": "self_distill: k of distillation_mode='topk_logits'."})
