@@ -58,6 +58,7 @@ __all__ = [
     "completion_token_logits",
     "target_loss",
     "target_loss_backward",
+    "pad_rows",
     "token_awr_loss",
     "self_distill_loss",
     "DISTILLATION_MODES",
@@ -78,6 +79,15 @@ def _checkpointing(model) -> bool:
     (transformers' ``GradientCheckpointingLayer``), so a prefix cannot be shared."""
     return model.training and torch.is_grad_enabled() and any(
         getattr(m, "gradient_checkpointing", False) for m in model.modules())
+
+
+def pad_rows(values: Sequence[Sequence[float]], like: torch.Tensor) -> torch.Tensor:
+    """Right-pad ragged rows with zeros into a tensor of ``like``'s shape, dtype and device (the
+    per-row weights, targets and teachers of a micro-batch, beside its log-probs)."""
+    out = torch.zeros_like(like)
+    for b, row in enumerate(values):
+        out[b, : len(row)] = torch.tensor(row, dtype=like.dtype, device=like.device)
+    return out
 
 
 def _shared_prefix(model, prompt_ids: Sequence[Sequence[int]], share_prefix: bool) -> tuple[int, list | None]:
@@ -192,10 +202,7 @@ def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids:
     for start in range(0, n, chunk_size):
         chunk = slice(start, start + chunk_size)
         logp, valid = _action_logprobs(model, prompt_ids[chunk], action_ids[chunk], temperature, shared, leaves)
-        weights = torch.zeros_like(logp)
-        for b, row in enumerate(target[chunk]):
-            weights[b, : len(row)] = torch.tensor(row, dtype=logp.dtype)
-        loss = target_loss(logp, weights, valid) * (logp.shape[0] / n)
+        loss = target_loss(logp, pad_rows(target[chunk], logp), valid) * (logp.shape[0] / n)
         if not torch.isfinite(loss):
             return loss.detach()
         grads = torch.autograd.grad(loss * scale, params + flat_leaves, allow_unused=True)

@@ -45,6 +45,7 @@ from ..losses import (
     action_set_kl,
     completion_token_logits,
     packed_action_logprobs,
+    pad_rows,
     reference_model,
     self_distill_loss,
     target_loss,
@@ -84,14 +85,6 @@ def _specs(env: Any) -> list:
     if env is None:
         return []
     return list(env) if isinstance(env, (list, tuple)) else [env]
-
-
-def _padded(values: list[list[float]], like: torch.Tensor) -> torch.Tensor:
-    """Right-pad ragged rows with zeros into a tensor of ``like``'s shape, dtype and device."""
-    out = torch.zeros_like(like)
-    for b, row in enumerate(values):
-        out[b, : len(row)] = torch.tensor(row, dtype=like.dtype, device=like.device)
-    return out
 
 
 def _finite(values: list[float]) -> list[float]:
@@ -866,12 +859,17 @@ class RICOLTrainer(Trainer):
             loss = target_loss_backward(model, [r["prompt_ids"] for r in rows], [r["action_ids"] for r in rows],
                                         [r["weights"] for r in rows], self.args.rollout_temperature,
                                         chunk_size=self.args.update_chunk_size, scale=scale)
+        self._record("weighted_nll", loss)   # as recorded in one pass, before a non-finite one is skipped
         if not torch.isfinite(loss):
-            self.skipped_nonfinite_steps += 1
-            warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
+            self._skip_micro_batch()
             loss = torch.zeros((), device=loss.device)
-        self._record("weighted_nll", loss)
         return (loss * scale).detach()
+
+    def _skip_micro_batch(self) -> None:
+        """Count and report a micro-batch whose loss was NaN/inf: a NaN/inf loss would corrupt the
+        adapter, so its gradient is skipped."""
+        self.skipped_nonfinite_steps += 1
+        warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
 
     def _next_rows(self) -> list[dict]:
         rows = [self._buffer[i] for i in self._micro_batches[self._cursor % len(self._micro_batches)]]
@@ -886,9 +884,7 @@ class RICOLTrainer(Trainer):
             return (loss, None) if return_outputs else loss
         loss = self.micro_batch_loss(model, self._next_rows())
         if not torch.isfinite(loss):
-            # a NaN/inf loss would corrupt the adapter: skip this micro-batch's gradient
-            self.skipped_nonfinite_steps += 1
-            warnings.warn(f"non-finite loss at step {self.state.global_step}; micro-batch skipped")
+            self._skip_micro_batch()
             loss = sum((p * 0.0).sum() for p in model.parameters() if p.requires_grad)
         return (loss, None) if return_outputs else loss
 
@@ -907,7 +903,7 @@ class RICOLTrainer(Trainer):
         prompts = [r["prompt_ids"] for r in rows]
         if self.args.loss_type == "target":
             logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature)
-            loss = target_loss(logp, _padded([r["weights"] for r in rows], logp), valid)
+            loss = target_loss(logp, pad_rows([r["weights"] for r in rows], logp), valid)
             if self.args.kl_coef > 0:
                 with reference_model(model) as reference:
                     logp_ref, _ = packed_action_logprobs(reference, prompts, [r["action_ids"] for r in rows], temperature)
@@ -920,7 +916,7 @@ class RICOLTrainer(Trainer):
                                                self._teacher if vocabulary_teacher is None else vocabulary_teacher)
             else:
                 token_logp = token_logprobs(logits, targets)
-                loss = token_awr_loss(token_logp, _padded([r["weights"] for r in rows], token_logp), mask)
+                loss = token_awr_loss(token_logp, pad_rows([r["weights"] for r in rows], token_logp), mask)
             if self.args.kl_coef > 0:
                 with reference_model(model) as reference:
                     logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature)
@@ -938,9 +934,9 @@ class RICOLTrainer(Trainer):
         ``vocabulary_teacher`` (by each row's ``row``)."""
         args = self.args
         token_logp = logits.new_zeros(targets.shape)
-        mask = mask & (_padded([r["weights"] for r in rows], token_logp) > 0)
+        mask = mask & (pad_rows([r["weights"] for r in rows], token_logp) > 0)
         if args.distillation_mode == "sampled_token":
-            teacher = _padded([r["teacher"] for r in rows], token_logp)
+            teacher = pad_rows([r["teacher"] for r in rows], token_logp)
         else:
             teacher = logits.new_zeros(logits.shape)
             for b, r in enumerate(rows):
@@ -949,7 +945,7 @@ class RICOLTrainer(Trainer):
         return self_distill_loss(
             logits, targets, mask, teacher, mode=args.distillation_mode, alpha=args.distillation_alpha,
             topk=args.distillation_topk, add_tail=args.distillation_add_tail,
-            old_logp=_padded([r["old_logp"] for r in rows], token_logp), is_clip=args.distillation_is_clip)
+            old_logp=pad_rows([r["old_logp"] for r in rows], token_logp), is_clip=args.distillation_is_clip)
 
     def _record(self, name: str, value: torch.Tensor) -> None:
         self._step_metrics.setdefault(name, []).append(float(value))
