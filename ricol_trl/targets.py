@@ -9,6 +9,9 @@ the ``train_weights`` column the loss reads (:data:`WEIGHTS_COLUMN`):
   ``ricl``: pi* = normalise(pi^(1 - alpha) pi'^alpha) (:func:`ricl_target`; with
   ``icl_scorer="reference"``, pi* = normalise(pi_k exp(alpha A / beta)), :func:`tilted_target`);
   ``expert``: uniform over the state's optimal actions (:func:`expert_target`);
+  ``labels``: uniform over the actions the reflector recommended at the state, one per feedback
+  sample (``feedback_action``; :func:`expert_target` on them) -- plain distillation of the labels
+  as given, wrong ones included;
 * ``loss_type="token_awr"``: one weight per token of the taken action -- RICL's per-token
   exp(alpha A_i / beta), the baselines' exp(alpha A / beta) on every token, both normalised over
   the iteration and clipped at ``awr_clip`` (:func:`token_awr_weights`); RWR's
@@ -30,11 +33,14 @@ import torch
 
 from .advantages import expert_target, ricl_target, rwr_weights, tilted_target, token_awr_weights
 
-__all__ = ["ESTIMATORS", "WEIGHTS_COLUMN", "training_weights", "zero_nonfinite"]
+__all__ = ["ESTIMATORS", "REFLECTED_ESTIMATORS", "WEIGHTS_COLUMN", "training_weights", "zero_nonfinite"]
 
 #: every advantage estimator: RICL's in-context advantage, the expert ceiling (no advantage: pi*
-#: read off the scripted expert's optimal actions), and the return-based baselines
-ESTIMATORS = ("ricl", "expert", "monte_carlo", "rwr", "gigpo")
+#: read off the scripted expert's optimal actions), plain distillation of the reflector's labels,
+#: and the return-based baselines
+ESTIMATORS = ("ricl", "expert", "labels", "monte_carlo", "rwr", "gigpo")
+#: the estimators that read a reflector's answers (the others read returns only)
+REFLECTED_ESTIMATORS = ("ricl", "expert", "labels")
 #: the column of a trained iteration's rows that holds each row's weights
 WEIGHTS_COLUMN = "train_weights"
 
@@ -50,6 +56,8 @@ def training_weights(data: datasets.Dataset, *, estimator: str, loss_type: str, 
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if estimator == "expert":
         return expert_target(data["optimal_actions"], data["actions"])
+    if estimator == "labels":
+        return expert_target([[a for a in labels if a] for labels in data["feedback_action"]], data["actions"])
     if loss_type == "target":
         if estimator != "ricl":
             raise ValueError(f"loss_type='target' needs pi* over the action set, which {estimator!r} does not give")

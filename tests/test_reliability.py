@@ -844,7 +844,7 @@ def test_the_package_never_evaluates_text_or_runs_a_shell():
     ("min_free_disk_mb", -1, "min_free_disk_mb must be >= 0"),
     ("episodes_per_iteration", 0, "episodes_per_iteration must be an integer >= 1"),
     ("loss_type", "dpo", "loss_type must be one of ('target', 'token_awr', 'self_distill')"),
-    ("advantage_estimator", "gae", "advantage_estimator must be one of ('ricl', 'expert', 'monte_carlo', 'rwr', 'gigpo')"),
+    ("advantage_estimator", "gae", "advantage_estimator must be one of ('ricl', 'expert', 'labels', 'monte_carlo', 'rwr', 'gigpo')"),
 ])
 def test_bad_config_values_name_the_field(tmp_path, field, value, message):
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -44,6 +44,15 @@ def test_expert_target_is_uniform_over_the_optimal_actions():
     assert weights(data, estimator="expert", loss_type="target") == [[0.5, 0.0, 0.5], [0.0, 1.0]]
 
 
+def test_labels_target_is_uniform_over_the_recommended_actions_as_given():
+    # one entry per feedback sample; "" = that sample named no action; the state's true optimal
+    # actions play no part (a wrong label is distilled as it is)
+    data = datasets.Dataset.from_dict({"actions": [["a", "b", "c"], ["a", "b"], ["a", "b"]],
+                                       "feedback_action": [["c"], ["a", "b"], [""]],
+                                       "optimal_actions": [["a"], ["a"], ["a"]]})
+    assert weights(data, estimator="labels", loss_type="target") == [[0.0, 0.0, 1.0], [0.5, 0.5], [0.0, 0.0]]
+
+
 def test_token_weights_of_the_baselines_and_of_rwr():
     data = datasets.Dataset.from_dict({"actions": [["go forward", "toggle"]] * 3, "action_index": [0, 1, -1],
                                        "advantage": [1.0, -1.0, 0.0], "return_to_go": [0.9, 0.0, 0.5]})
@@ -68,7 +77,7 @@ def test_bad_combinations_are_refused():
         weights(data, estimator="ppo", loss_type="target")
     with pytest.raises(ValueError, match="does not give"):
         weights(data, estimator="monte_carlo", loss_type="target")
-    assert ESTIMATORS == ("ricl", "expert", "monte_carlo", "rwr", "gigpo")
+    assert ESTIMATORS == ("ricl", "expert", "labels", "monte_carlo", "rwr", "gigpo")
 
 
 def test_non_finite_rows_get_exact_zeros():

@@ -83,7 +83,7 @@ class StopAt(TrainerCallback):
     ("history_window", -1, "history_window must be an integer >= 0"),
     ("episodes_per_iteration", 0, "episodes_per_iteration must be an integer >= 1"),
     ("loss_type", "ppo", "loss_type must be one of ('target', 'token_awr', 'self_distill')"),
-    ("advantage_estimator", "gae", "advantage_estimator must be one of ('ricl', 'expert', 'monte_carlo', 'rwr', 'gigpo')"),
+    ("advantage_estimator", "gae", "advantage_estimator must be one of ('ricl', 'expert', 'labels', 'monte_carlo', 'rwr', 'gigpo')"),
     ("group_size", 0, "group_size must be an integer >= 1"),
     ("gigpo_gamma", 1.5, "gigpo_gamma must be in [0, 1]"),
     ("gigpo_mode", "std", "gigpo_mode must be one of ('mean_std_norm', 'mean_norm')"),
@@ -731,6 +731,41 @@ def test_expert_estimator_refuses_a_reflector_without_optimal_actions(tmp_path):
                      processing_class=tokenizer, peft_config=lora())
     with pytest.raises(ValueError, match="loss_type='target'"):
         config(tmp_path, advantage_estimator="expert", loss_type="token_awr")
+
+
+def test_labels_estimator_distils_the_noisy_labels_the_expert_ceiling_does_not(tmp_path):
+    from ricol_trl.reflectors import NoisyReflector, make_reflector
+
+    def rows_of(name, estimator):
+        noisy = NoisyReflector(make_reflector("trajectory", "babyai/goto"), accuracy=0.0, seed=3)
+        trainer = trainer_for(tmp_path / name, reflector=noisy, advantage_estimator=estimator, num_iterations=1,
+                              updates_per_iteration=None)
+        trainer.train()
+        return datasets.load_from_disk(str(tmp_path / name / "out/trajectories/iteration-0000/rows"))
+
+    labelled = rows_of("labels", "labels")
+    judged = [row for row in labelled if row["feedback_action"][0]]
+    assert judged and "logprobs_icl" not in labelled.column_names
+    for row in judged:   # all the mass on the (wrong) label the reflector gave
+        label = row["feedback_action"][0]
+        assert label not in row["optimal_actions"]
+        assert row["train_weights"] == pytest.approx([1.0 if a == label else 0.0 for a in row["actions"]])
+    for row in labelled:
+        if not row["feedback_action"][0]:
+            assert row["train_weights"] == [0.0] * len(row["actions"])   # unjudged: trains nothing
+    ceiling = rows_of("expert", "expert")   # reads optimal_actions, which the noise leaves alone
+    row = next(r for r in ceiling if r["optimal_actions"])
+    assert row["train_weights"] == pytest.approx([1.0 / len(row["optimal_actions"]) if a in row["optimal_actions"] else 0.0
+                                                  for a in row["actions"]])
+
+
+def test_labels_estimator_refuses_a_reflector_that_names_no_action(tmp_path):
+    model, tokenizer = make_tiny_model()
+    with pytest.raises(ValueError, match="names actions"):
+        RICOLTrainer(model, args=config(tmp_path, advantage_estimator="labels"), env="babyai/goto",
+                     processing_class=tokenizer, peft_config=lora())
+    with pytest.raises(ValueError, match="loss_type='target'"):
+        config(tmp_path, advantage_estimator="labels", loss_type="token_awr")
 
 
 # ---------------------------------------------------------------------------------- held-out agreement

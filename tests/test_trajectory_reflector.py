@@ -209,6 +209,20 @@ def test_observations_and_missions_are_read_as_the_environment_writes_them():
     assert parse_mission("open the red ball") is None and parse_mission("dance") is None
 
 
+def test_noise_on_top_names_a_wrong_action_in_the_reflectors_own_words():
+    from ricol_trl.reflectors import NoisyReflector
+
+    grouped = _grouped(_real_episodes("babyai/goto"))
+    clean = [r for per in BabyAITrajectoryReflector().reflect(grouped) for r in per]
+    noisy = [r for per in NoisyReflector(BabyAITrajectoryReflector(), accuracy=0.0, seed=2).reflect(grouped) for r in per]
+    judged = [(c, n) for c, n in zip(clean, noisy) if c.feedback]
+    assert judged
+    for c, n in judged:   # every judged step flipped to an action the search did not find optimal
+        assert n.flipped and n.recommended_action not in c.optimal_actions
+        assert n.feedback == f"'{n.recommended_action}' is the best action here."
+    assert all(n.feedback is None for c, n in zip(clean, noisy) if not c.feedback)   # nothing to flip
+
+
 @pytest.mark.parametrize(("env_id", "share"), [
     ("babyai/open", 0.95),
     # the planner also moves the object to put the other one next to, which these episodes reward

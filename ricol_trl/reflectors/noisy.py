@@ -7,7 +7,7 @@ import json
 import random
 from typing import Any, Sequence
 
-from .base import Reflection, Reflector, ScriptedReflector, hindsight_views
+from .base import Reflection, Reflector, hindsight_views
 from .cache import ReflectionCache
 
 __all__ = ["NoisyReflector"]
@@ -33,7 +33,8 @@ class NoisyReflector(Reflector):
 
     Flipping, by kind of base:
 
-    * the base is a :class:`~ricol_trl.reflectors.ScriptedReflector` (the scripted experts), sets
+    * the base phrases a named action (it has ``feedback_for(row, action)``: the scripted
+      experts, :class:`~ricol_trl.reflectors.BabyAITrajectoryReflector`), the reflection sets
       ``recommended_action`` and the row has an action set:
       the step recommends a wrong action, written with the base's own phrasing
       (``base.feedback_for(row, wrong_action)``), so wrong feedback reads like right feedback;
@@ -96,7 +97,9 @@ class NoisyReflector(Reflector):
                 continue
             original = json.dumps({"original_feedback": reflection.feedback, "original_raw": reflection.raw})
             actions = view.actions
-            feedback_for = self.base.feedback_for if isinstance(self.base, ScriptedReflector) else None
+            # any reflector that phrases a named action (the scripted experts, the trajectory
+            # reflector) gets its wrong label in its own words
+            feedback_for = getattr(self.base, "feedback_for", None)
             if reflection.recommended_action is not None and actions and feedback_for is not None:
                 wrong = self._wrong_action(rng, actions, reflection)
                 if wrong is not None:

@@ -71,7 +71,10 @@ class RICOLConfig(TrainingArguments):
         advantage_estimator (`str`, defaults to `"ricl"`): ``"ricl"`` (log-ratio of the policy with
             and without feedback), ``"expert"`` (the distillation ceiling: pi* uniform over the
             reflector's ``optimal_actions`` of each visited state, no in-context scoring; needs a
-            scripted expert reflector and ``loss_type="target"``), or the baselines
+            scripted expert reflector and ``loss_type="target"``), ``"labels"`` (plain
+            distillation of the reflector's labels: pi* uniform over the actions it recommended at
+            each visited state, as given -- under ``NoisyReflector`` the wrong ones too; needs a
+            reflector that names actions and ``loss_type="target"``), or the baselines
             ``"monte_carlo"`` (return-to-go minus a baseline), ``"rwr"`` (reward-weighted
             regression, exp(G / beta)) and ``"gigpo"`` (GiGPO's episode- plus anchor-state-level
             group advantages, Feng et al. 2025; each reset seed is played ``group_size`` times);
@@ -408,8 +411,9 @@ class RICOLConfig(TrainingArguments):
         elif self.distillation_topk is not None:
             errors.append(f"distillation_topk={self.distillation_topk!r} applies to distillation_mode='topk_logits' only: "
                           "leave it unset (None)")
-        if self.advantage_estimator == "expert" and self.loss_type != "target":
-            errors.append("advantage_estimator='expert' gives pi* over the whole action set: use loss_type='target'")
+        if self.advantage_estimator in ("expert", "labels") and self.loss_type != "target":
+            errors.append(f"advantage_estimator={self.advantage_estimator!r} gives pi* over the whole action set: "
+                          "use loss_type='target'")
         if errors:
             raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
         super().__post_init__()

@@ -58,7 +58,7 @@ from ..reflectors import ReflectionCache, reflect_dataset
 from ..ricl import add_advantages, score_with_feedback
 from ..rollout import RandomPolicy, Rollout, ScoringPolicy, collect_rollouts, run_rollouts
 from ..scoring import ActionScorer, ScoreMemo, encode_prompt, preferred_precision, token_logprobs
-from ..targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
+from ..targets import REFLECTED_ESTIMATORS, WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from ..trajectories import FEATURES, replace_columns, summarize, validate_trajectories
 from . import reporting, storage
 from .ricol_config import RICOLConfig
@@ -212,12 +212,16 @@ class RICOLTrainer(Trainer):
             validate_trajectories(train_dataset)
         given = set(train_dataset.column_names) if train_dataset is not None else set()
         needs_reflector = (args.advantage_estimator == "ricl" and "feedback" not in given) or (
-            args.advantage_estimator == "expert" and "optimal_actions" not in given)
+            args.advantage_estimator == "expert" and "optimal_actions" not in given) or (
+            args.advantage_estimator == "labels" and "feedback_action" not in given)
         if needs_reflector and reflector is None:
             if args.advantage_estimator == "expert":
                 raise ValueError("advantage_estimator='expert' needs a scripted expert reflector that reports "
                                  "optimal_actions (e.g. BabyAIHindsightReflector()), or a train_dataset with an "
                                  "'optimal_actions' column")
+            if args.advantage_estimator == "labels":
+                raise ValueError("advantage_estimator='labels' needs a reflector that names actions (e.g. "
+                                 "make_reflector('trajectory', env_id)), or a train_dataset with a 'feedback_action' column")
             raise ValueError(
                 "advantage_estimator='ricl' needs a reflector (e.g. BabyAIHindsightReflector(), HFReflector(...), "
                 "OpenAIReflector(...)), or a train_dataset with a 'feedback' column"
@@ -421,9 +425,9 @@ class RICOLTrainer(Trainer):
         times["time/rollout"] = time.perf_counter() - started
 
         started = time.perf_counter()
-        if args.advantage_estimator in ("ricl", "expert") and len(data):
-            if "feedback" not in data.column_names or (args.advantage_estimator == "expert"
-                                                       and "optimal_actions" not in data.column_names):
+        if args.advantage_estimator in REFLECTED_ESTIMATORS and len(data):
+            needed = {"ricl": "feedback", "expert": "optimal_actions", "labels": "feedback_action"}[args.advantage_estimator]
+            if "feedback" not in data.column_names or needed not in data.column_names:
                 # loaded once (the file only grows during a run); in memory, room for a few
                 # iterations (or the whole offline dataset), so a long run's memory stays flat
                 room = max(self.REFLECTION_CACHE_ENTRIES, 2 * len(data) * args.num_feedback_samples)
@@ -464,11 +468,15 @@ class RICOLTrainer(Trainer):
                 )
                 if keep_teacher:
                     data, self._teacher = data
-            if args.advantage_estimator == "expert":
-                if not any(data["optimal_actions"]):
+            if args.advantage_estimator in ("expert", "labels"):
+                if args.advantage_estimator == "expert" and not any(data["optimal_actions"]):
                     raise ValueError("advantage_estimator='expert' needs a reflector that reports optimal_actions "
                                      "(a scripted expert such as BabyAIHindsightReflector); none of this iteration's "
                                      "steps has them")
+                if args.advantage_estimator == "labels" and not any(a for labels in data["feedback_action"] for a in labels):
+                    raise ValueError("advantage_estimator='labels' needs a reflector that names actions (a scripted "
+                                     "expert, the trajectory reflector, or an LLM reflector with the hindsight prompt); "
+                                     "none of this iteration's steps has a recommended action")
                 if acted:   # pi_k as recorded while acting, for the KL metrics
                     data = replace_columns(data, {"logprobs_base": data["action_logprobs"]})
             else:
