@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--output", default="", help="write the JSON result here")
     args = parser.parse_args(own)
 
-    from ricol_trl import cli
+    from ricol_trl import cli, iteration
     from ricol_trl.trainer import ricol_trainer
 
     trainer_class = ricol_trainer.RICOLTrainer
@@ -110,7 +110,7 @@ def main(argv=None) -> dict:
     for attribute, name in wrapped.items():
         memory.wrap(trainer_class, attribute, name)
     for function, name in {"reflect_dataset": "reflect", "score_with_feedback": "scoring"}.items():
-        memory.wrap(ricol_trainer, function, name)   # imported by name into the trainer's module
+        memory.wrap(iteration, function, name)   # imported by name into the iteration's module
     started = time.perf_counter()
     with memory:
         summary = cli.run_train(["--config", args.config, "--output_dir", args.output_dir, *passed])

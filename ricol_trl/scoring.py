@@ -680,6 +680,7 @@ class ActionScorer:
         self._prefix_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
         # kept prompts: per-layer (keys, values) with conversation_cache="copy", a conversation_cache() with "in_place"
         self._prompt_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]] | object] = OrderedDict()
+        self._cached_version: tuple | None = None   # the weights version the two KV caches hold
         self._completion_cache: dict[str, list[int]] = {}
         self._suffix = completion_suffix(tokenizer) if include_end else ""
         self.stats = {"forward_calls": 0, "tokens_forwarded": 0, "prefix_hits": 0, "prefix_misses": 0}
@@ -702,10 +703,38 @@ class ActionScorer:
         return ids
 
     def clear_cache(self) -> None:
-        """Drop the shared-prefix and kept-prompt KV caches (they are also invalidated
-        automatically when any parameter is modified in place, e.g. by an optimizer step)."""
+        """Drop the shared-prefix and kept-prompt KV caches now, to free their memory. Never
+        needed for correctness: they are keyed by the function the model computes
+        (:meth:`_cache_version`) and emptied whenever it changes."""
         self._prefix_cache.clear()
         self._prompt_cache.clear()
+
+    @contextlib.contextmanager
+    def reference(self):
+        """Score with the model's adapter disabled -- the base policy, the reference critic::
+
+            with scorer.reference():
+                base = scorer.score(prompts, actions)
+
+        The KV caches key the disabled adapter themselves (:meth:`_cache_version`): nothing
+        computed with the adapter on is reused inside, nor the other way round. Raises
+        ``ValueError`` for a model without adapters."""
+        disable = getattr(self.model, "disable_adapter", None)
+        if disable is None:
+            raise ValueError("reference() needs a model with adapters (peft): the reference is the model with its "
+                             "adapter disabled")
+        with disable():
+            yield self
+
+    def _cache_version(self) -> tuple:
+        """The key of what the KV caches hold: :meth:`_weights_version` and the precision. When it
+        changes (an optimizer step, an adapter disabled or enabled) both caches are emptied, as
+        their entries would only wait to be evicted."""
+        version = (self._weights_version(), self.precision)
+        if version != self._cached_version:
+            self.clear_cache()
+            self._cached_version = version
+        return version
 
     PROBE_STRIDE = 257   # trainable values read per cache lookup: 1 in 257
 
@@ -932,7 +961,7 @@ class ActionScorer:
         """
         first = prompt_ids[0]
         common = common_prefix_length(prompt_ids)
-        version = (self._weights_version(), self.precision)
+        version = self._cache_version()
         best_length, best_key = 0, None
         for key in self._prefix_cache:
             tokens, key_version = key
@@ -1012,7 +1041,7 @@ class ActionScorer:
     def _score_packed(self, prompt_ids, completions, return_logits):
         keep = bool(self.prompt_cache_size)
         if keep:    # one prompt per batch in this mode
-            version = (self._weights_version(), self.precision)   # the same before and after this forward
+            version = self._cache_version()   # the same before and after this forward
             shared, prefix_layers, extended = self._kept_prompt(prompt_ids[0], version)
         else:
             shared, prefix_layers = self._prefix(prompt_ids)

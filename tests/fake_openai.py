@@ -10,7 +10,9 @@ body; ``"close"`` promises a longer body than it sends, then closes the connecti
 empty message; ``"garbage"`` symbols and control characters; ``"huge"`` ~100 000 characters;
 ``"answer"`` the text in ``server.answer``; ``"model"`` what ``server.respond(messages)`` returns
 (a stand-in model reading the prompt it was sent). With ``server.fail_first = n`` the first ``n``
-attempts of every prompt get HTTP 500 before the mode answers.
+attempts of every prompt get HTTP 500 before the mode answers. With ``server.gather = n`` every
+request waits (up to ``gather_timeout`` s) until ``n`` requests have been in flight at once, so a
+client's concurrency shows whatever the machine's load; ``server.gathered`` is set once it happened.
 """
 
 from __future__ import annotations
@@ -35,6 +37,9 @@ class FakeOpenAI:
         self.answer = ""
         self.respond = None
         self.fail_first = 0
+        self.gather = 0
+        self.gather_timeout = 30.0
+        self.gathered = threading.Event()
         self.requests = []
         self.attempts: dict[str, int] = {}
         self.in_flight = 0
@@ -59,8 +64,12 @@ class FakeOpenAI:
                     attempt = fake.attempts[prompt]
                     fake.in_flight += 1
                     fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
+                    if fake.gather and fake.in_flight >= fake.gather:
+                        fake.gathered.set()
                 done = False
                 try:
+                    if fake.gather:
+                        fake.gathered.wait(fake.gather_timeout)
                     time.sleep(fake.delay)
                     mode = fake.mode
                     if mode == "slow":

@@ -324,7 +324,7 @@ def test_make_env_and_protocol():
     observation, info = env.reset(seed=1)
     assert set(info) >= {"state", "action_played", "valid_action", "success", "step"}
     json.dumps(info)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown environment id 'babaisai/nope'"):
         make_env("babaisai/nope")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import gymnasium
 import numpy as np
@@ -175,7 +176,7 @@ def test_full_view_line_order():
 
 
 def test_describe_rejects_bad_shapes():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape("expected an (n, n, 3) egocentric image, got shape (7, 7)")):
         describe(np.zeros((7, 7)))
 
 
@@ -333,7 +334,7 @@ def test_truncation_at_max_steps_gives_zero_reward():
         assert reward == 0 and not terminated and not info["success"]
         assert truncated == (step == 64)
         assert info["step"] == step
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match=re.escape("the episode is over; call reset()")):
         env.step("turn left")
 
 
@@ -406,7 +407,7 @@ def test_held_out_missions():
     opened = make("open", held_out="only")
     opened.reset(seed=0)
     assert opened.mission in ("open the red door", "open the grey door")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="held_out must be one of .*, got 'sometimes'"):
         make("goto", held_out="sometimes")
 
 
@@ -440,7 +441,7 @@ def test_registry_and_unknown_ids(monkeypatch):
     monkeypatch.setattr(envs, "_FAMILIES", {"babyai": ".babyai"})  # other families may be absent
     with pytest.raises(ValueError, match="babyai/goto"):
         make_env("babyai/gotoo")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown BabyAI task 'fly'"):
         make("fly")
 
 

@@ -180,7 +180,7 @@ def test_lfs_multipart_upload_and_ranged_download(fake_hub):
 def test_non_local_hosts_are_refused(fake_hub):
     import httpx2
 
-    with pytest.raises((httpx2.ConnectError, OSError)):
+    with pytest.raises((httpx2.ConnectError, OSError), match="refusing to resolve non-local host 'huggingface.co'"):
         httpx2.get("https://huggingface.co/api/whoami-v2", timeout=2)
     assert fake_hub.blocked_hosts == ["huggingface.co"]
     fake_hub.blocked_hosts.clear()  # acknowledged, so the fixture does not fail the test at teardown

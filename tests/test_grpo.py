@@ -13,16 +13,17 @@ def test_an_episode_is_one_completion_with_masked_observations():
     model, tokenizer = make_tiny_model()
     played = play_conversations(model, tokenizer, "keydoor", seeds=[0, 1], max_episode_steps=4,
                                 generator=torch.Generator().manual_seed(0))
+    assert len(played) == 2
     for episode in played:
         n = len(episode["completion_ids"])
         assert len(episode["env_mask"]) == n == len(episode["logprobs"])
         assert 1 <= episode["length"] <= 4
         # the trained tokens are exactly the chosen actions (each ends with the end-of-turn token)
-        trained = [t for t, m in zip(episode["completion_ids"], episode["env_mask"]) if m]
+        trained = [t for t, m in zip(episode["completion_ids"], episode["env_mask"], strict=True) if m]
         text = tokenizer.decode(trained)
         assert sum(text.count(a) for a in ("left", "right")) >= episode["length"]
-        assert all(lp <= 0 for lp, m in zip(episode["logprobs"], episode["env_mask"]) if m)
-        assert all(lp == 0 for lp, m in zip(episode["logprobs"], episode["env_mask"]) if not m)
+        assert all(lp <= 0 for lp, m in zip(episode["logprobs"], episode["env_mask"], strict=True) if m)
+        assert all(lp == 0 for lp, m in zip(episode["logprobs"], episode["env_mask"], strict=True) if not m)
         # prompt + completion is the chat template of the whole conversation, token for token
         full = tokenizer.decode(episode["prompt_ids"] + episode["completion_ids"])
         assert full.count("Observation:") == episode["length"]
@@ -57,7 +58,8 @@ def test_kept_conversation_caches_play_the_same_episodes():
                                 num_envs=2)
     plain = play_conversations(model, tokenizer, "keydoor", seeds=[0, 1, 2], max_episode_steps=5, greedy=True,
                                scorer=ActionScorer(model, tokenizer))
-    for a, b in zip(cached, plain):
+    assert len(cached) == len(plain) == 3
+    for a, b in zip(cached, plain, strict=True):
         assert a["completion_ids"] == b["completion_ids"] and a["env_mask"] == b["env_mask"]
         assert torch.allclose(torch.tensor(a["logprobs"]), torch.tensor(b["logprobs"]), atol=1e-5)
         assert a["length"] == b["length"] and a["episode_return"] == b["episode_return"]

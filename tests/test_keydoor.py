@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -44,7 +46,7 @@ def test_make_env_and_protocol():
     env = make_env("keydoor", length=5, max_steps=8)
     assert (env.length, env.max_steps, env.start) == (5, 8, 2)
     assert isinstance(make("", length=4), KeyDoorEnv)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown keydoor environment 'nope'"):
         make("nope")
 
 
@@ -113,7 +115,7 @@ def test_key_pickup_and_door_opens_with_key():
     assert info["state"] == {"pos": 6, "has_key": True, "t": 10}
     assert reward == pytest.approx(1 - 0.9 * 10 / 21)
     assert "open the door" in observation
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match=re.escape("the episode is over; call reset()")):
         env.step("go left")
 
 
@@ -146,7 +148,7 @@ def test_truncation_and_success_on_the_last_step():
     assert [r[3] for r in results] == [False] * 4 + [True]
     observation, reward, terminated, truncated, info = results[-1]
     assert reward == 0.0 and not terminated and observation.endswith("You are out of steps.")
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match=re.escape("the episode is over; call reset()")):
         env.step("go right")
     # solving on exactly the last allowed step is a success (terminated, not truncated)
     env = KeyDoorEnv(max_steps=9)
@@ -176,9 +178,9 @@ def test_invalid_action_plays_fallback_with_notice():
     assert env.step("??")[4]["action_played"] == "go right"
     env = KeyDoorEnv(fallback_action=None)
     env.reset()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape("'??' is not one of the actions ['go left', 'go right']")):
         env.step("??")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="fallback_action 'pick up' is not one of"):
         KeyDoorEnv(fallback_action="pick up")
 
 
@@ -216,11 +218,14 @@ def test_seeding_random_start():
 
 
 @pytest.mark.parametrize(
-    "kwargs",
-    [{"length": 2}, {"length": 7.0}, {"max_steps": 0}, {"start": 0}, {"start": 6}, {"start": "left"}, {"time_penalty": 1.5}],
+    "kwargs,message",
+    [({"length": 2}, "length must be an integer >= 3"), ({"length": 7.0}, "length must be an integer >= 3"),
+     ({"max_steps": 0}, "max_steps must be a positive integer"), ({"start": 0}, "start cell must be in 1..5"),
+     ({"start": 6}, "start cell must be in 1..5"), ({"start": "left"}, "start must be 'middle', 'random' or a cell index"),
+     ({"time_penalty": 1.5}, "time_penalty must be in [0, 1]")],
 )
-def test_invalid_configuration(kwargs):
-    with pytest.raises(ValueError):
+def test_invalid_configuration(kwargs, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
         KeyDoorEnv(**kwargs)
 
 
@@ -232,7 +237,7 @@ def test_transition_function():
     assert transition(5, True, 1, length=7) == (6, True, True, "opened_door")
     assert transition(1, False, 0, length=7, pickup_action=True) == (0, False, False, "moved")
     assert transition(0, False, 2, length=7, pickup_action=True) == (0, True, False, "picked_key")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="action index 2 is not valid for this action set"):
         transition(3, False, 2, length=7)
 
 
@@ -280,7 +285,7 @@ def test_optimal_policy_tie_breaks_and_dominates():
     for _ in range(5):
         other = exact_values(rng.dirichlet([1, 1], size=(21, 7, 2))).V
         assert np.all(best >= other - 1e-12)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="tie_break must be 'first' or 'uniform', got 'random'"):
         optimal_policy(tie_break="random")
 
 
@@ -382,18 +387,18 @@ def test_policy_validation_errors():
         exact_values(lambda s: {"jump": 1.0}, length=5, max_steps=6)
     with pytest.raises(ValueError, match="gamma"):
         exact_values(good, length=5, max_steps=6, gamma=1.5)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="policy must be a probability table"):
         exact_values("uniform", length=5, max_steps=6)
     # door-cell rows are ignored (they may be anything)
     door_zero = good.copy()
     door_zero[:, 4] = 0.0
     np.testing.assert_allclose(exact_values(door_zero, length=5, max_steps=6).V, exact_values(good, length=5, max_steps=6).V)
     values = exact_values(good, length=5, max_steps=6)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=re.escape("t 6 outside 0..5")):
         values.advantage({"pos": 1, "has_key": False, "t": 6}, 0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="'jump' is not one of the actions"):
         values.advantage({"pos": 1, "has_key": False, "t": 0}, "jump")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="state must be a dict with keys 'pos', 'has_key', 't'"):
         values.advantage({"pos": 1}, 0)
 
 

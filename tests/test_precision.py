@@ -96,6 +96,7 @@ def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkey
     and pi_k's re-scoring run in critic_precision ("auto" follows the override too)."""
     import datasets
 
+    import ricol_trl.iteration as iteration_module
     import ricol_trl.trainer.ricol_trainer as trainer_module
 
     monkeypatch.setenv(PRECISION_ENV, forced)
@@ -113,7 +114,7 @@ def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkey
         return wrapper
 
     monkeypatch.setattr(trainer_module, "run_rollouts", tagged("rollout", trainer_module.run_rollouts))
-    monkeypatch.setattr(trainer_module, "score_with_feedback", tagged("icl", trainer_module.score_with_feedback))
+    monkeypatch.setattr(iteration_module, "score_with_feedback", tagged("icl", iteration_module.score_with_feedback))
     model, tokenizer = make_tiny_model()
     args = RICOLConfig(output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
                        max_episode_steps=3, per_device_train_batch_size=2, eval_episodes=2, disable_tqdm=True,

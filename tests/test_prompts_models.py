@@ -19,7 +19,7 @@ def test_feedback_positions_only_add_text(position):
     plain = build_messages("INSTR", "the obs", [("o", "a")])
     with_feedback = build_messages("INSTR", "the obs", [("o", "a")], feedback="go left", feedback_position=position)
     assert len(plain) == len(with_feedback)
-    changed = [i for i, (p, f) in enumerate(zip(plain, with_feedback)) if p != f]
+    changed = [i for i, (p, f) in enumerate(zip(plain, with_feedback, strict=True)) if p != f]
     assert changed == ([0] if position == "system" else [len(plain) - 1])
     text = with_feedback[changed[0]]["content"]
     assert f"{FEEDBACK_HEADER}\ngo left" in text
@@ -41,9 +41,9 @@ def test_tiny_model_is_deterministic_and_offline():
     b, tok_b = make_tiny_model("llama", seed=11)
     c, _ = make_tiny_model("llama", seed=12)
     assert tok_a.get_vocab() == tok_b.get_vocab()
-    for (name, pa), (_, pb) in zip(a.named_parameters(), b.named_parameters()):
+    for (name, pa), (_, pb) in zip(a.named_parameters(), b.named_parameters(), strict=True):
         assert torch.equal(pa, pb), name
-    assert not all(torch.equal(pa, pc) for pa, pc in zip(a.parameters(), c.parameters()))
+    assert not all(torch.equal(pa, pc) for pa, pc in zip(a.parameters(), c.parameters(), strict=True))
     ids = tok_a("turn left", add_special_tokens=False)["input_ids"]
     assert tok_a.decode(ids) == "turn left" and len(ids) <= 3
     text = tok_a.apply_chat_template([{"role": "user", "content": "hi"}], tokenize=False, add_generation_prompt=True)
@@ -68,7 +68,7 @@ def test_load_model_local_folder(tmp_path):
     model.save_pretrained(tmp_path)
     tokenizer.save_pretrained(tmp_path)
     loaded, loaded_tok = load_model(str(tmp_path))
-    for pa, pb in zip(model.parameters(), loaded.parameters()):
+    for pa, pb in zip(model.parameters(), loaded.parameters(), strict=True):
         assert torch.equal(pa, pb)
     assert loaded_tok.chat_template == tokenizer.chat_template
 
@@ -83,7 +83,7 @@ def test_default_model_converts_caches_and_reloads(tmp_path):
     assert (tmp_path / "SmolLM2-135M-Instruct" / "model.safetensors").is_file()
     assert model.config.num_hidden_layers == 30 and model.config.vocab_size == 49152
     reloaded, _ = load_default_model(cache_dir=tmp_path, device="cpu")
-    for pa, pb in zip(model.parameters(), reloaded.parameters()):
+    for pa, pb in zip(model.parameters(), reloaded.parameters(), strict=True):
         assert torch.equal(pa, pb)
     ids = tokenizer.apply_chat_template([{"role": "user", "content": "Say hi"}], tokenize=False, add_generation_prompt=True)
     assert ids.endswith("<|im_start|>assistant\n")

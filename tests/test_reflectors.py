@@ -325,13 +325,16 @@ def _client(server, **kwargs):
 
 
 def test_openai_success_auth_and_concurrency(fake_openai):
-    # long enough that two workers overlap even on a loaded machine
-    fake_openai.delay = 0.3
+    # the server holds the requests until two are in flight at once (so two workers overlap
+    # however loaded the machine), then answers each after 0.3 s (time for a third to show up
+    # were the client to send more than max_concurrency at once)
+    fake_openai.gather, fake_openai.delay = 2, 0.3
     client = _client(fake_openai, max_concurrency=2)
     out = client.reflect([_rows(n=3), _rows("e1", n=3)])
     assert [r.feedback for r in out[0]] == [f"at step {t}, go left." for t in range(3)]
     assert all(r.raw.startswith("Feedback:") and r.error is None for o in out for r in o)
-    assert len(fake_openai.requests) == 6 and fake_openai.max_in_flight == 2
+    assert fake_openai.gathered.is_set()   # two requests were in flight together...
+    assert len(fake_openai.requests) == 6 and fake_openai.max_in_flight == 2   # ...and never more
     request = fake_openai.requests[0]
     assert request["path"] == "/v1/chat/completions" and request["auth"] == f"Bearer {KEY}"
     assert request["body"]["model"] == "fake-model" and request["body"]["messages"][0]["role"] == "system"
@@ -374,9 +377,9 @@ def test_openai_gives_up_on_500(fake_openai):
 def test_openai_timeout(fake_openai):
     fake_openai.mode = "slow"
     client = _client(fake_openai, timeout=0.2, max_retries=1)
-    start = time.monotonic()
     out = client.reflect([_rows(n=1)])
-    assert time.monotonic() - start < 3.0
+    # the server answers each attempt after 1 s: a client that waited past its 0.2 s timeout would
+    # have the answer, not a timeout error
     assert out[0][0].feedback is None and "timeout" in out[0][0].error
     assert len(fake_openai.requests) == 2
 
@@ -400,9 +403,9 @@ def test_openai_retry_after_is_honoured_up_to_the_clients_cap(fake_openai):
     # a Retry-After beyond the openai client's cap (minutes) is not waited for
     fake_openai.attempts.clear()
     fake_openai.retry_after = "3600"
-    start = time.monotonic()
     r = client.reflect([_rows(n=1)])[0][0]
-    assert time.monotonic() - start < 10.0
+    # given up on at once: one attempt, no retry (waited for, a retry would have been answered)
+    assert list(fake_openai.attempts.values()) == [1] and len(fake_openai.requests) == 3
     assert r.feedback is None and "HTTP 429" in r.error and KEY not in r.error
 
 

@@ -35,7 +35,9 @@ from test_trainer import config, lora, trainer_for
 from ricol_trl import RICOLTrainer
 from ricol_trl.envs import make_env
 from ricol_trl.models import make_tiny_model
+from ricol_trl.prompts import with_feedback
 from ricol_trl.reflectors import KeyDoorHindsightReflector, OpenAIReflector, Reflection, reflect_dataset
+from ricol_trl.reflectors.prompting import parse_feedback
 from ricol_trl.rollout import GenerationPolicy, RandomPolicy, collect_rollouts
 from ricol_trl.trajectories import validate_trajectories
 
@@ -162,8 +164,7 @@ def test_python_reflector_faults_cost_only_feedback(tmp_path, fault, attempt):
     tried(f"Python reflector: {fault}", PYTHON_REFLECTOR_FAULTS[fault])
     trainer = trainer_for(tmp_path, env="keydoor", reflector=_OddReflector(fault), eval_episodes=0,
                           rollout_seed=attempt, reflector_timeout=0.5)
-    started = time.monotonic()
-    with pytest.warns() if fault != "enormous" else contextlib.nullcontext():
+    with (pytest.warns() if fault != "enormous" else contextlib.nullcontext()) as caught:
         trainer.train()
     record_ = trainer.iteration_records()[0]
     rows = saved_rows(tmp_path / "out")["iteration-0000"]
@@ -174,20 +175,25 @@ def test_python_reflector_faults_cost_only_feedback(tmp_path, fault, attempt):
         assert all(len(r[0]) <= 4000 for r in rows["feedback_raw"])
     else:
         assert record_["reflector_failures"] == record_["env_steps"] and record_["feedback_fraction"] == 0.0
-    if fault == "hang":
-        assert time.monotonic() - started < 30
+    if fault == "hang":   # every call was cut at its 0.5 s limit (left to sleep its 3 s, it would have answered)
+        assert any("no answer within 0.5 s" in str(w.message) for w in caught), [str(w.message) for w in caught]
     record(f"Python reflector: {fault}", attempt, 0)
 
 
 # =================================================================================== policy faults
 class _StuckReflector(KeyDoorHindsightReflector):
-    """Every call hangs: for ever, or (``release`` given) until the test releases it."""
+    """Every call hangs: for ever, or (``release`` given) until the test releases it. With ``log``
+    each call first appends the id of the process it runs in to that file."""
 
-    def __init__(self, release=None):
+    def __init__(self, release=None, log=None):
         super().__init__()
         self.release = release
+        self.log = log
 
     def reflect_views(self, views, sample=0):
+        if self.log is not None:
+            with open(self.log, "a") as handle:
+                handle.write(f"{os.getpid()}\n")
         if self.release is None:
             time.sleep(3600)
         else:
@@ -206,7 +212,7 @@ def _live_reflector_workers() -> tuple[int, int]:
 
 
 @ATTEMPTS
-def test_hung_reflector_calls_leave_a_bounded_number_of_live_workers(attempt):
+def test_hung_reflector_calls_leave_a_bounded_number_of_live_workers(tmp_path, attempt):
     import threading
 
     from ricol_trl.reflectors.workers import MAX_ABANDONED_THREADS
@@ -215,23 +221,29 @@ def test_hung_reflector_calls_leave_a_bounded_number_of_live_workers(attempt):
           "in worker processes and in threads")
     data = collect_rollouts(RandomPolicy(seed=attempt), "keydoor", num_episodes=8, num_envs=4, seed=attempt,
                             max_episode_steps=4, progress=False)
-    chunks = len(set(data["episode_id"]))   # chunk_steps=4 and episodes of <= 4 steps: about one call each
+    chunks = len(set(data["episode_id"]))   # chunk_steps=4 and episodes of 4 steps (keydoor needs 9): one call each
     assert chunks >= 6 and _live_reflector_workers() == (0, 0)
-    # processes: each hung call's worker is killed, the next call forks a fresh one
-    started = time.monotonic()
+    # processes: each hung call's worker is killed, the next call forks a fresh one -- every call
+    # started (none waited behind a hung one), each in a process of its own
+    log = tmp_path / "calls"
     with pytest.warns(UserWarning, match="worker process was stopped"):
-        out = reflect_dataset(data, _StuckReflector(), progress=False, chunk_steps=4, timeout=0.3, worker="process")
+        out = reflect_dataset(data, _StuckReflector(log=log), progress=False, chunk_steps=4, timeout=0.3,
+                              worker="process")
     assert sum(out["reflector_errors"]) == len(data) and not any(f[0] for f in out["feedback"])
     assert _live_reflector_workers() == (0, 0)
-    assert time.monotonic() - started < chunks * 0.3 + 20
+    pids = log.read_text().split()
+    assert len(pids) == chunks and len(set(pids)) == chunks and str(os.getpid()) not in pids
     # threads cannot be killed: at most MAX_ABANDONED_THREADS run on, later calls fail at once
+    # (without starting: only MAX_ABANDONED_THREADS calls ever began)
     release = threading.Event()
+    log = tmp_path / "thread-calls"
     try:
         with pytest.warns(UserWarning, match="failed and get no feedback"):
-            out = reflect_dataset(data, _StuckReflector(release), progress=False, chunk_steps=4, timeout=0.3,
+            out = reflect_dataset(data, _StuckReflector(release, log=log), progress=False, chunk_steps=4, timeout=0.3,
                                   worker="thread")
         assert sum(out["reflector_errors"]) == len(data)
         assert _live_reflector_workers() == (0, MAX_ABANDONED_THREADS)
+        assert log.read_text().split() == [str(os.getpid())] * MAX_ABANDONED_THREADS
     finally:
         release.set()
     deadline = time.monotonic() + 30
@@ -541,8 +553,12 @@ def test_one_process_killed_the_others_stop_and_the_resumed_run_is_whole(tmp_pat
     tried(f"one process killed: {fault}", RANK_FAULTS[fault][0])
     folder = tmp_path / "out"
     killed, seconds = _launch(folder, "--kill-at", RANK_FAULTS[fault][1], "--kill-rank", "1")
-    assert killed.returncode != 0 and "rank 1" in killed.stderr or "exitcode" in killed.stderr, killed.stderr[-3000:]
-    assert seconds < 300   # the survivor did not wait for ever (the launcher stopped it)
+    assert killed.returncode != 0 and ("rank 1" in killed.stderr or "exitcode" in killed.stderr), killed.stderr[-3000:]
+    # the survivor did not wait for ever: the launcher's failure report has process 1 killed by
+    # the fault and process 0 ended too (stopped by the launcher, or by its broken collective);
+    # the launch's own timeout bounds the wait should it ever hang
+    assert re.search(r"rank\s*: 1 \(local_rank: 1\)\s+exitcode\s*: -9\b", killed.stderr), killed.stderr[-3000:]
+    assert re.search(r"rank\s*: 0 \(local_rank: 0\)\s+exitcode\s*: -?[1-9]", killed.stderr), killed.stderr[-3000:]
     before = _snapshot(folder)
     assert before   # iteration 0 of both processes had been saved
     resumed, _ = _launch(folder, "--resume")
@@ -557,8 +573,9 @@ def test_a_hung_process_makes_the_others_time_out(tmp_path):
     folder = tmp_path / "out"
     hung, seconds = _launch(folder, "--kill-at", "collective:2", "--kill-rank", "1", "--hang", "--ddp-timeout", "20")
     assert hung.returncode != 0
-    assert re.search(r"[Tt]imed? ?out", hung.stderr), hung.stderr[-3000:]   # the collective's bounded wait ended it
-    assert seconds < 250
+    # the collective's bounded wait ended it (the event, rather than a wall-time ceiling; the
+    # launch's own timeout bounds the wait should it ever hang)
+    assert re.search(r"[Tt]imed? ?out", hung.stderr), hung.stderr[-3000:]
     record("one process hung", 0, 0, seconds_to_stop=round(seconds, 1))
 
 
@@ -662,14 +679,41 @@ def test_without_fsync_a_power_loss_loses_the_saved_rows(tmp_path, uninterrupted
 
 
 # ================================================================================== disk faults
-def _mount_namespace_available() -> bool:
-    probe = subprocess.run(["unshare", "--mount", "--map-root-user", "sh", "-c",
-                            "d=$(mktemp -d) && mount -t tmpfs -o size=1m tmpfs $d && umount $d"], capture_output=True)
-    return probe.returncode == 0
+_TMPFS_MISSING: list[str | None] = []   # the probe's answer, once per session
 
 
-needs_tmpfs = pytest.mark.skipif(shutil.which("unshare") is None or not _mount_namespace_available(),
-                                 reason="needs unshare and mount in a user namespace to make a small tmpfs")
+def _tmpfs_missing() -> str | None:
+    """What stops this machine making a small private tmpfs (None: nothing)."""
+    if not _TMPFS_MISSING:
+        if shutil.which("unshare") is None:
+            _TMPFS_MISSING.append("the `unshare` command (util-linux) is not installed")
+        else:
+            probe = subprocess.run(["unshare", "--mount", "--map-root-user", "sh", "-c",
+                                    "d=$(mktemp -d) && mount -t tmpfs -o size=1m tmpfs $d && umount $d"],
+                                   capture_output=True, text=True)
+            _TMPFS_MISSING.append(None if probe.returncode == 0 else
+                                  f"`unshare --mount --map-root-user` cannot mount a tmpfs (rc={probe.returncode}: "
+                                  f"{probe.stderr.strip()[-300:]})")
+    return _TMPFS_MISSING[0]
+
+
+@pytest.fixture
+def _tmpfs_precondition():
+    """Skip a disk-fault test where no private tmpfs can be made -- but fail under CI (``CI=true``,
+    as .ci/run exports), so CI can never pass without running the disk-full, low-space and
+    read-only tests."""
+    missing = _tmpfs_missing()
+    if missing is None:
+        return
+    how = ("install util-linux and allow unprivileged user namespaces (sysctl kernel.unprivileged_userns_clone=1 "
+           "and user.max_user_namespaces > 0; in a container, run it with --privileged or "
+           "--security-opt seccomp=unconfined --security-opt apparmor=unconfined)")
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI=true and this disk-fault test cannot run: {missing}. To provide it, {how}.", pytrace=False)
+    pytest.skip(f"needs unshare and mount in a user namespace to make a small tmpfs: {missing} ({how})")
+
+
+needs_tmpfs = pytest.mark.usefixtures("_tmpfs_precondition")
 
 
 def _in_small_disk(script: str, tmp_path: Path) -> subprocess.CompletedProcess:
@@ -699,10 +743,14 @@ def test_a_full_disk_stops_with_a_clear_error_and_resumes_after(tmp_path):
     assert "No space left on device" in last and "resume_from_checkpoint=True" in last
     assert "resume rc=0" in result.stdout, (tmp_path / "resume.log").read_text()[-3000:]
     before, after = tmp_path / "copy/before", tmp_path / "copy/after"
-    assert not list((before / "trajectories").glob("*.tmp")) if (before / "trajectories").exists() else True
+    # the iteration saved before the disk filled is there, whole (it loads and validates), and no
+    # half-written save was left behind
+    saved_before = saved_rows(before)
+    assert "iteration-0000" in saved_before and len(saved_before["iteration-0000"]) > 0, sorted(saved_before)
+    assert not list((before / "trajectories").glob("*.tmp"))
     lost = 0
-    for folder in (before / "trajectories").glob("iteration-*") if (before / "trajectories").exists() else []:
-        lost += 0 if _fingerprint(folder) == _fingerprint(after / "trajectories" / folder.name) else 1
+    for name in saved_before:
+        lost += 0 if _fingerprint(before / "trajectories" / name) == _fingerprint(after / "trajectories" / name) else 1
     assert lost == 0 and sorted(saved_rows(after)) == ["iteration-0000", "iteration-0001", "iteration-0002"]
     record("disk full during a save", 0, lost)
 
@@ -824,7 +872,17 @@ def test_reflector_and_model_text_is_only_data(tmp_path, text, monkeypatch):
     assert raw == {text}   # stored verbatim as data
     assert not list(tmp_path.rglob("PWNED*")) and not list(Path("/tmp").glob("PWNED*"))
     assert not list(ROOT.rglob("PWNED*"))
-    prompts_with_feedback = [f[0] for f in rows["feedback"] if f[0]]
+    # the feedback that goes into the prompts is the answer's cleaned text (parse_feedback), never
+    # evaluated: every step's prompt carries it verbatim, once, as a message's content
+    expected = parse_feedback(text, trainer.args.max_feedback_chars)
+    assert (expected is None) == ("<|im_end|>" in text)   # the chat-token answer is cut to garbage
+    assert [f[0] for f in rows["feedback"]] == [expected or ""] * len(rows)
+    prompts_with_feedback = [with_feedback(p, f[0], trainer.args.feedback_position)
+                             for p, f in zip(rows["prompt"], rows["feedback"], strict=True) if f[0]]
+    assert len(prompts_with_feedback) == (len(rows) if expected else 0)
+    for messages in prompts_with_feedback:
+        rendered = trainer.processing_class.apply_chat_template(messages, tokenize=False)
+        assert sum(m["content"].count(expected) for m in messages) == 1 and rendered.count(expected) == 1
     record("reflector text as code", 0, 0, inserted=len(prompts_with_feedback))
 
 

@@ -142,10 +142,11 @@ def test_generation_policy_free_text(tiny):
         assert row["action_logprobs"] == []
         if not row["valid_action"]:
             assert row["action_played"] == "go forward" and row["action_index"] == -1
-    # an invalid action shows the env's notice in the next observation
+    # an invalid action shows the env's notice in the next observation (an untrained tiny model
+    # with GenerationPolicy's default seed names no action in 3 tokens: there are invalid rows)
     invalid = [r for r in ds if not r["valid_action"]]
-    if invalid:
-        assert "not a valid action" in invalid[0]["next_observation"]
+    assert invalid
+    assert all("not a valid action" in r["next_observation"] for r in invalid)
 
 
 def test_invalid_arguments():

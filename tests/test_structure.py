@@ -10,7 +10,7 @@ ROOT = pathlib.Path(ricol_trl.__file__).parent
 
 #: The data flow, upstream first: a part may import only the parts before it.
 ORDER = ["durability", "envs", "experts", "prompts", "scoring", "trajectories", "models", "rollout", "reflectors",
-         "advantages", "targets", "ricl", "losses", "trainer", "grpo", "viewer", "cli"]
+         "advantages", "targets", "ricl", "iteration", "losses", "trainer", "grpo", "viewer", "cli"]
 
 
 def _imports():

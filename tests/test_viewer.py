@@ -113,22 +113,35 @@ def test_page_of_a_real_run_shows_episodes_bars_and_coloured_tokens(run_dir, bro
 
 
 def test_filters_work_from_the_url_and_from_the_form(run_dir, browser, tmp_path):
+    # The run's rows, with its first episode marked successful and given a positive advantage and
+    # every other episode a negative one: the tiny model's run has no success and advantages of
+    # ~1e-4 (their signs hang on the precision), so every filter below selects a non-empty part
+    # of the episodes, never all of them, whatever the machine.
+    run_rows = rows_of(run_dir)
+    first = run_rows[0]["episode_id"]
+    advantage = [0.25 if e == first else -0.25 for e in run_rows["episode_id"]]
+    success = [e == first for e in run_rows["episode_id"]]
+    rows = (run_rows.remove_columns(["advantage", "episode_success"]).add_column("advantage", advantage)
+            .add_column("episode_success", success))
+    rows.save_to_disk(str(tmp_path / "rows"))
     page = tmp_path / "run.html"
-    build_viewer(str(run_dir), page)
-    rows = rows_of(run_dir)
+    build_viewer(str(tmp_path / "rows"), page)
     by_episode: dict[str, list[float]] = {}
-    for episode, advantage in zip(rows["episode_id"], rows["advantage"]):
-        by_episode.setdefault(episode, []).append(advantage)
+    for episode, value in zip(rows["episode_id"], rows["advantage"], strict=True):
+        by_episode.setdefault(episode, []).append(value)
     positive = sorted(e for e, values in by_episode.items() if sum(values) / len(values) > 0)
     negative = sorted(e for e, values in by_episode.items() if sum(values) / len(values) < 0)
-    assert positive or negative
+    successful = sorted({e for e, ok in zip(rows["episode_id"], rows["episode_success"], strict=True) if ok})
+    assert positive == successful == [first] and negative and first not in negative
 
+    browser.open(page_url(page))
+    assert sorted(listed(browser)) == sorted(by_episode)   # unfiltered: every episode
     browser.open(page_url(page, "adv=pos&env=babyai/goto&it=0"))
     assert sorted(listed(browser)) == positive
     browser.open(page_url(page, "adv=neg"))
     assert sorted(listed(browser)) == negative
     browser.open(page_url(page, "success=1"))
-    assert sorted(listed(browser)) == sorted({e for e, ok in zip(rows["episode_id"], rows["episode_success"]) if ok})
+    assert sorted(listed(browser)) == successful
     # the form, driven by a script: a search that matches nothing empties the list and goes in the URL
     browser.open(page_url(page))
     browser.evaluate("(() => { const s = document.querySelector('#filters [name=q]'); s.value = 'no such mission';"
@@ -241,7 +254,7 @@ def test_serve_answers_with_the_page_on_localhost(tmp_path):
     assert address[0].startswith("http://127.0.0.1:")
     with urllib.request.urlopen(address[0], timeout=10) as reply:
         assert reply.read() == page.read_bytes()
-    with pytest.raises(urllib.error.HTTPError):
+    with pytest.raises(urllib.error.HTTPError, match="HTTP Error 404"):
         urllib.request.urlopen(address[0] + "etc/passwd", timeout=10)
 
 

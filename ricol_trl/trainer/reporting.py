@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["PAPER_TITLE", "PAPER_ARXIV_ID", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines"]
+__all__ = ["PAPER_TITLE", "PAPER_ARXIV_ID", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines", "env_name"]
 
 PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
 PAPER_ARXIV_ID = "2602.17497"
@@ -114,3 +114,12 @@ def model_card(*, name: str, library: str, base_model: str | None, tags: list[st
         lines += ["", "## Learning curve", "", "![learning curve](learning_curve.png)"]
     lines += ["", "## Citation", "", "```bibtex", CITATION, "```", ""]
     return "\n".join(lines)
+
+
+def env_name(env) -> str:
+    """A run's environments as text: ids as given, factories by name; "offline trajectories"
+    without any."""
+    env = env if env is not None else "offline trajectories"
+    if isinstance(env, (list, tuple)):
+        return ", ".join(e if isinstance(e, str) else getattr(e, "__name__", type(e).__name__) for e in env)
+    return env if isinstance(env, str) else getattr(env, "__name__", type(env).__name__)

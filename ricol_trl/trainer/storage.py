@@ -30,7 +30,7 @@ from ..durability import durable_replace, fsync_dir, fsync_tree, write_text_dura
 __all__ = [
     "TEACHER_FILE", "TRAINER_STATE", "CHECKPOINT_MANIFEST", "save_iteration", "load_iteration",
     "rewrite_metrics", "complete_checkpoint", "seal_checkpoint", "last_complete_checkpoint", "check_writable",
-    "free_disk_bytes", "folder_bytes", "free_space_problem", "disk_failure",
+    "free_disk_bytes", "folder_bytes", "free_space_problem", "disk_failure", "iteration_records",
 ]
 
 TEACHER_FILE = "teacher_logprobs.pt"   # an iteration's self-distillation teacher, beside its rows
@@ -223,3 +223,15 @@ def disk_failure(error: BaseException, folder: Path) -> str | None:
             return "No space left on device"
         return f"torch could not write the file ({str(error).strip()[:120]})"
     return None
+
+
+def iteration_records(trajectories_dir: Path) -> list[dict]:
+    """The saved ``metrics.json`` of every iteration under ``trajectories_dir``, in order (one
+    per iteration: of a multi-process run, rank 0's)."""
+    records = []
+    if trajectories_dir.exists():
+        for path in sorted(trajectories_dir.glob("iteration-*/metrics.json")):
+            if "-rank" in path.parent.name and not path.parent.name.endswith("-rank0"):
+                continue
+            records.append(json.loads(path.read_text()))
+    return records

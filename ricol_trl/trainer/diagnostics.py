@@ -1,0 +1,192 @@
+"""What the trainer measures besides the loss: an iteration's metrics, how well an update fits pi*,
+the policy's agreement with the reflector on held-out states, and its KL to the base model.
+
+Each is a function of values handed in (rows, scorers, a reduction over processes) and returns a
+dict of metrics; :class:`~ricol_trl.trainer.RICOLTrainer` calls them and logs what they return.
+``reduce_sum`` is the sum over processes of a float64 tensor (``None``: one process).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import datasets
+import torch
+
+from ..losses import packed_action_logprobs
+from ..reflectors import reflect_dataset
+from ..rollout import RandomPolicy, collect_rollouts
+from ..scoring import ActionScorer
+from ..trajectories import summarize
+
+__all__ = ["iteration_metrics", "policy_column", "fit_sample", "fit_kl", "fit_after", "agreement_states",
+           "agreement", "kl_to_base", "KL_STATES", "AGREEMENT_SEED_OFFSET", "AGREEMENT_STATES_PER_EPISODE"]
+
+KL_STATES = 32   # states per iteration on which the KL to the base policy and the fit are measured
+AGREEMENT_SEED_OFFSET = 500_000   # held-out agreement states are reset from eval_seed + this
+AGREEMENT_STATES_PER_EPISODE = 8
+
+Reduce = Callable[[torch.Tensor], torch.Tensor] | None
+
+
+def _summed(values: list[float], reduce_sum: Reduce) -> list[float]:
+    totals = torch.tensor(values, dtype=torch.float64)
+    return (reduce_sum(totals) if reduce_sum is not None else totals).tolist()
+
+
+def iteration_metrics(data: datasets.Dataset, counts: dict[str, int], reduce_sum: Reduce = None) -> dict[str, float]:
+    """Iteration metrics summed over processes: episodes, success, return, length, invalid
+    actions, advantage mean/std, feedback coverage, reflector failures, KL(pi || pi'), and the
+    fault ``counts`` (``env_failures``, ``nonfinite_fallbacks``, ``nonfinite_rows``)."""
+    # the per-process episode summary, turned back into sums so processes can be added up
+    summary = summarize(data)
+    n_episodes, steps = summary["episodes"], len(data)
+    has = lambda name: len(data) and name in data.column_names  # noqa: E731
+    advantage = [a for a in data["advantage"] if math.isfinite(a)] if has("advantage") else []
+    feedback = data["feedback"] if has("feedback") else []
+    (n_ep, wins, ret, steps, invalid, a_sum, a_sq, a_n, fb, errors, lz, lz_n, env_failures, fallbacks,
+     nonfinite_rows) = _summed([
+        n_episodes,
+        summary["success_rate"] * n_episodes,
+        summary["mean_return"] * n_episodes,
+        steps,
+        summary["invalid_action_rate"] * steps,
+        sum(advantage), sum(a * a for a in advantage), len(advantage),
+        sum(1 for f in feedback if any(f)), sum(data["reflector_errors"]) if has("reflector_errors") else 0,
+        sum(data["log_z"]) if has("log_z") else 0.0, len(data["log_z"]) if has("log_z") else 0,
+        counts.get("env_failures", 0), counts.get("nonfinite_fallbacks", 0), counts.get("nonfinite_rows", 0),
+    ], reduce_sum)
+    a_mean = a_sum / a_n if a_n else 0.0
+    return {
+        "episodes": n_ep,
+        "env_steps": steps,
+        "success_rate": wins / n_ep if n_ep else 0.0,
+        "mean_return": ret / n_ep if n_ep else 0.0,
+        "mean_length": steps / n_ep if n_ep else 0.0,
+        "invalid_action_rate": invalid / steps if steps else 0.0,
+        "advantage/mean": a_mean,
+        "advantage/std": math.sqrt(max(a_sq / a_n - a_mean ** 2, 0.0)) if a_n else 0.0,
+        "feedback_fraction": fb / steps if steps else 0.0,
+        "reflector_failures": errors,
+        "kl_base_to_icl": lz / lz_n if lz_n else 0.0,
+        "env_failures": env_failures,
+        "nonfinite_fallbacks": fallbacks,
+        "nonfinite_rows": nonfinite_rows,
+    }
+
+
+def policy_column(data: datasets.Dataset) -> str | None:
+    """The column holding pi_k's log-probs over the action set: ``logprobs_policy`` when a
+    separate critic scored ``logprobs_base`` (``icl_scorer="reference"``), else ``logprobs_base``."""
+    for column in ("logprobs_policy", "logprobs_base"):
+        if column in data.column_names:
+            return column
+    return None
+
+
+# ------------------------------------------------------------------ how well the update fits pi*
+def fit_sample(buffer: list[dict], data: datasets.Dataset, loss_type: str, n: int = KL_STATES) -> list[dict]:
+    """Up to ``n`` trained rows of ``buffer`` (the trainer's rows of ``data``; evenly spaced,
+    target loss only) with pi_k's log-probs as ``logp_before``: the rows on which KL(pi* ||
+    pi_theta) is measured before and after the update."""
+    column = policy_column(data)
+    if loss_type != "target" or not buffer or column is None:
+        return []
+    candidates = [i for i, row in enumerate(buffer) if sum(row["weights"]) > 0]
+    picked = [candidates[int(j * len(candidates) / n)] for j in range(min(n, len(candidates)))]
+    before = data.select(picked)[column] if picked else []
+    return [dict(buffer[i], logp_before=b) for i, b in zip(picked, before)]
+
+
+def fit_kl(rows: list[dict], logps: list[list[float]]) -> float:
+    """Mean KL(pi* || pi) over ``rows`` (:func:`fit_sample`), pi given by ``logps`` (one row each)."""
+    total = 0.0
+    for row, logp in zip(rows, logps, strict=True):
+        target = torch.tensor(row["weights"], dtype=torch.float64)
+        logp = torch.tensor(logp[: len(target)], dtype=torch.float64)
+        support = target > 0
+        total += float((target[support] * (target[support].log() - logp[support])).sum())
+    return total / len(rows)
+
+
+def fit_after(model: Any, rows: list[dict], scorer: ActionScorer, temperature: float) -> dict[str, float]:
+    """``fit/kl_target_after``: KL(pi* || pi_{k+1}) on ``rows`` once the update is done, in the
+    precision of ``scorer`` (the one pi_k's log-probs were scored in). Below
+    ``fit/kl_target_before`` the update moved toward pi*; near 0 it reached it."""
+    if not rows:
+        return {}
+    was_training = model.training
+    model.eval()
+    logps = []
+    with torch.no_grad(), scorer.autocast():
+        for start in range(0, len(rows), 8):
+            chunk = rows[start : start + 8]
+            logp, _ = packed_action_logprobs(model, [r["prompt_ids"] for r in chunk], [r["action_ids"] for r in chunk],
+                                             temperature)
+            logps += logp.float().cpu().tolist()
+    model.train(was_training)
+    return {"fit/kl_target_after": fit_kl(rows, logps)}
+
+
+# ------------------------------------------------------------------ held-out agreement
+def agreement_states(args, reflector: Any, env: Any) -> datasets.Dataset:
+    """The held-out state set of ``args.agreement_states``: states spread evenly over
+    uniform-random episodes on seeds no training or evaluation episode uses (from ``eval_seed +``
+    :data:`AGREEMENT_SEED_OFFSET`), with the reflector's optimal actions; columns ``prompt``,
+    ``actions``, ``optimal_actions``. Empty when the reflector reports no optimal actions."""
+    n = args.agreement_states
+    episodes = math.ceil(n / AGREEMENT_STATES_PER_EPISODE)
+    seeds = [args.eval_seed + AGREEMENT_SEED_OFFSET + i for i in range(episodes)]
+    data = collect_rollouts(
+        RandomPolicy(seed=args.seed), env, num_episodes=episodes, num_envs=min(episodes, 16), seeds=seeds,
+        history_window=args.history_window, max_episode_steps=args.max_episode_steps, env_kwargs=args.env_kwargs,
+        progress=False, max_env_failures=args.max_env_failures,
+    )
+    data = reflect_dataset(data, reflector, progress=False)
+    by_episode: dict[str, list[int]] = {}
+    for i, (episode, optimal) in enumerate(zip(data["episode_id"], data["optimal_actions"])):
+        if optimal:
+            by_episode.setdefault(episode, []).append(i)
+    picked = []
+    for rows in by_episode.values():   # evenly spread over each episode
+        k = min(len(rows), AGREEMENT_STATES_PER_EPISODE)
+        picked += [rows[int(j * len(rows) / k)] for j in range(k)]
+    return data.select(picked[:n]).select_columns(["prompt", "actions", "optimal_actions"])
+
+
+def agreement(scorer: ActionScorer, states: datasets.Dataset) -> dict[str, float]:
+    """The policy of ``scorer`` on ``states`` (:func:`agreement_states`): ``agreement/p_optimal``
+    (mean pi(optimal set)), ``agreement/argmax`` (fraction of states whose greedy action is
+    optimal) and ``agreement/states``."""
+    logprobs = scorer.score(states["prompt"], states["actions"]).logprobs
+    p_optimal, hits = [], []
+    for b, (actions, optimal) in enumerate(zip(states["actions"], states["optimal_actions"])):
+        logp = logprobs[b, : len(actions)].float()
+        mask = torch.tensor([a in optimal for a in actions])
+        p_optimal.append(float(logp.exp()[mask].sum()))
+        hits.append(float(mask[int(logp.argmax())]))
+    return {"agreement/p_optimal": sum(p_optimal) / len(p_optimal), "agreement/argmax": sum(hits) / len(hits),
+            "agreement/states": float(len(hits))}
+
+
+# ------------------------------------------------------------------ distance from the base model
+def kl_to_base(scorer: ActionScorer, data: datasets.Dataset, reduce_sum: Reduce = None,
+               n: int = KL_STATES) -> dict[str, float]:
+    """``kl_to_base``: mean KL(pi_k || pi_base) over the action set on up to ``n`` of the
+    iteration's states (evenly spaced), pi_k read from the rows (:func:`policy_column`) and
+    pi_base scored with the adapter disabled (:meth:`ActionScorer.reference`). Empty without
+    adapters."""
+    column = policy_column(data)
+    if not hasattr(scorer.model, "disable_adapter") or not len(data) or column is None:
+        return {}
+    rows = sorted({int(i * len(data) / n) for i in range(min(n, len(data)))})
+    subset = data.select(rows)
+    with scorer.reference():
+        reference = scorer.score(subset["prompt"], subset["actions"]).logprobs
+    total = 0.0
+    for b, current in enumerate(subset[column]):
+        p = torch.tensor(current)
+        total += float((p.exp() * (p - reference[b, : len(current)])).sum())
+    total, count = _summed([total, float(len(rows))], reduce_sum)
+    return {"kl_to_base": total / count}

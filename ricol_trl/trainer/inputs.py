@@ -1,0 +1,117 @@
+"""What a :class:`~ricol_trl.trainer.RICOLTrainer` is given, checked and made ready before
+anything runs: every mistake that can be seen from the arguments fails here, with the fix named,
+not mid-run."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import datasets
+import torch
+from transformers import set_seed
+
+from ..envs import make_env
+from ..iteration import FEEDBACK_COLUMN
+from ..models import CHATML_TEMPLATE, load_model
+from ..trajectories import validate_trajectories
+from . import schedule
+
+__all__ = ["check_data", "prepare_model", "resolve_icl_scorer", "check_environments"]
+
+#: what each reflected estimator asks of a reflector when the rows lack it
+_REFLECTOR_NEEDED = {
+    "ricl": "advantage_estimator='ricl' needs a reflector (e.g. BabyAIHindsightReflector(), HFReflector(...), "
+            "OpenAIReflector(...)), or a train_dataset with a 'feedback' column",
+    "expert": "advantage_estimator='expert' needs a scripted expert reflector that reports optimal_actions (e.g. "
+              "BabyAIHindsightReflector()), or a train_dataset with an 'optimal_actions' column",
+    "labels": "advantage_estimator='labels' needs a reflector that names actions (e.g. make_reflector('trajectory', "
+              "env_id)), or a train_dataset with a 'feedback_action' column",
+}
+
+
+def check_data(args, env: Any, reflector: Any, train_dataset: datasets.Dataset | None) -> None:
+    """Refuse a run with nothing to play or train on, an offline dataset that is not one of
+    trajectories, or an estimator that needs a reflector none is given for."""
+    if env is None and train_dataset is None:
+        raise ValueError("give env= (online training) or train_dataset= (offline training)")
+    if train_dataset is not None:
+        if not isinstance(train_dataset, datasets.Dataset):
+            raise TypeError(f"train_dataset must be a datasets.Dataset of trajectories, got {type(train_dataset).__name__}")
+        validate_trajectories(train_dataset)
+    given = set(train_dataset.column_names) if train_dataset is not None else set()
+    needed = FEEDBACK_COLUMN.get(args.advantage_estimator)
+    if needed is not None and needed not in given and reflector is None:
+        raise ValueError(_REFLECTOR_NEEDED[args.advantage_estimator])
+
+
+def prepare_model(model: Any, args, processing_class: Any, peft_config: Any, tags: list[str]) -> tuple[Any, Any, str | None]:
+    """``(model, tokenizer, model id)``: the model loaded from an id (:func:`load_model`, with
+    ``model_init_kwargs``) or taken as given; the tokenizer with a chat template (ChatML when it
+    has none, with a warning) and a pad token; adapters added from ``peft_config`` (initialised
+    from the config's seed); the model tagged with ``tags``."""
+    model_id = model if isinstance(model, str) else getattr(getattr(model, "config", None), "name_or_path", None)
+    if isinstance(model, str):
+        init = dict(args.model_init_kwargs or {})
+        model, tokenizer = load_model(model, dtype=init.pop("dtype", torch.float32),
+                                      trust_remote_code=bool(init.pop("trust_remote_code", False)))
+        if init:
+            raise ValueError(f"unsupported model_init_kwargs: {sorted(init)} (supported: dtype, trust_remote_code)")
+        processing_class = processing_class or tokenizer
+    elif args.model_init_kwargs:
+        warnings.warn("model_init_kwargs are ignored: the model is already instantiated")
+    if processing_class is None:
+        raise ValueError("pass processing_class= (the tokenizer) with a model object")
+    if getattr(processing_class, "chat_template", None) is None:
+        warnings.warn("the tokenizer has no chat template; using ChatML (ricol_trl.models.CHATML_TEMPLATE)")
+        processing_class.chat_template = CHATML_TEMPLATE
+    if processing_class.pad_token is None:
+        processing_class.pad_token = processing_class.eos_token
+    if peft_config is not None:
+        from peft import PeftConfig, PeftModel, get_peft_model
+
+        if not isinstance(peft_config, PeftConfig):
+            raise TypeError(f"peft_config must be a peft.PeftConfig (e.g. LoraConfig), got {type(peft_config).__name__}")
+        if isinstance(model, PeftModel):
+            raise ValueError("the model already has adapters: pass peft_config=None to train them, or merge them first")
+        set_seed(args.seed)  # the adapter's initialisation follows the config's seed
+        model = get_peft_model(model, peft_config)
+    if hasattr(model, "add_model_tags"):
+        model.add_model_tags(tags)
+    return model, processing_class, model_id
+
+
+def resolve_icl_scorer(args, model: Any) -> str:
+    """The run's in-context critic, ``"policy"`` or ``"reference"`` (``icl_scorer="auto"``: the
+    reference for the target loss on adapters); refuses the options that need adapters (the
+    reference critic, the KL term) on a model without them."""
+    adapters = hasattr(model, "disable_adapter")
+    if args.icl_scorer == "reference" and not adapters:
+        raise ValueError("icl_scorer='reference' needs adapters (peft_config): the critic is the model with its adapter disabled")
+    if args.kl_coef > 0 and not adapters:
+        raise ValueError("kl_coef > 0 needs adapters (peft_config): the reference is the model with its adapter disabled")
+    if args.icl_scorer != "auto":
+        return args.icl_scorer
+    return "reference" if args.loss_type == "target" and adapters else "policy"
+
+
+def check_environments(args, env: Any, eval_env: Any, offline: bool) -> dict[str, int | None]:
+    """Make every environment given by id once (an unknown id fails here, with close matches)
+    and return their own step caps; refuse a GiGPO layout that splits a group across processes
+    or environment kinds."""
+    step_caps = {}
+    for spec in schedule.env_specs(env) + schedule.env_specs(eval_env):
+        if isinstance(spec, str):
+            made = make_env(spec, **(args.env_kwargs or {}))
+            step_caps[spec] = getattr(made, "max_steps", None)
+            if hasattr(made, "close"):
+                made.close()
+    if args.advantage_estimator == "gigpo" and not offline:
+        groups, kinds = args.episodes_per_iteration // args.group_size, max(len(schedule.env_specs(env)), 1)
+        if groups < args.world_size or groups % (kinds * args.world_size if kinds > 1 else 1):
+            raise ValueError(
+                f"advantage_estimator='gigpo' plays {groups} groups of group_size={args.group_size} episodes per "
+                f"iteration on {args.world_size} process(es) and {kinds} environment kind(s): every process needs "
+                f"whole groups{' of every kind' if kinds > 1 else ''}; set episodes_per_iteration to a multiple of "
+                f"{args.group_size * args.world_size * kinds}")
+    return step_caps
