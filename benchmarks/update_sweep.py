@@ -113,14 +113,12 @@ def collect_rows(args) -> str:
 
 def kl_to_base(trainer, data) -> float:
     """Mean KL(pi_theta || pi_base) over the action set on ``data``'s states, pi_theta scored now."""
-    from ricol_trl.losses import action_set_kl, reference_model
+    from ricol_trl.losses import action_set_kl
 
     scorer = trainer.scorer
     policy = scorer.score(data["prompt"], data["actions"]).logprobs
-    scorer.clear_cache()   # the prefix cache is keyed by the weights, which disabling the adapter leaves untouched
-    with reference_model(trainer.model):
+    with scorer.reference():
         base = scorer.score(data["prompt"], data["actions"]).logprobs
-    scorer.clear_cache()
     return float(action_set_kl(policy, base, policy.isfinite() & base.isfinite()))
 
 

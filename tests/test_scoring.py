@@ -323,6 +323,31 @@ def test_one_scorer_follows_adapter_enable_and_disable():
     assert torch.allclose(again.sequence_logprobs, adapted.sequence_logprobs, atol=1e-6)
 
 
+def test_reference_scores_the_base_and_the_caches_follow_the_switch():
+    from peft import LoraConfig, get_peft_model
+
+    model, tokenizer = make_tiny_model(seed=6)
+    prompts = make_prompts(4)
+    base = ActionScorer(model, tokenizer, method="naive").score(prompts, ACTIONS)
+    with pytest.raises(ValueError, match="needs a model with adapters"):
+        with ActionScorer(model, tokenizer).reference():
+            pass
+    peft_model = get_peft_model(model, LoraConfig(r=4, target_modules="all-linear", init_lora_weights=False))
+    scorer = ActionScorer(peft_model, tokenizer)
+    adapted = scorer.score(prompts, ACTIONS)
+    assert scorer._prefix_cache   # the shared prefix is kept for the adapted policy
+    adapted_keys = set(scorer._prefix_cache)
+    with scorer.reference() as same:
+        assert same is scorer
+        reference = scorer.score(prompts, ACTIONS)
+        # the switch emptied the adapted policy's entries: only the reference's own are held
+        assert scorer._prefix_cache and not adapted_keys & set(scorer._prefix_cache)
+    again = scorer.score(prompts, ACTIONS)
+    assert torch.allclose(reference.sequence_logprobs, base.sequence_logprobs, atol=1e-5)
+    assert not torch.allclose(reference.sequence_logprobs, adapted.sequence_logprobs, atol=1e-4)
+    assert torch.allclose(again.sequence_logprobs, adapted.sequence_logprobs, atol=1e-6)
+
+
 def test_a_fused_optimizer_step_invalidates_the_cached_prefix():
     # a fused AdamW step (the transformers Trainer's default) bumps no version counter
     model, tokenizer = make_tiny_model(seed=1)
