@@ -175,3 +175,14 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
     again = bench.main(argv)   # finished runs are kept, not trained again
     assert (tmp_path / "w/bf16/seed3/summary.json").stat().st_mtime == stamp
     assert again["conditions"] == result["conditions"]
+
+
+def test_babyai_solution_lengths_measures_every_task_against_both_caps(tmp_path):
+    out = tmp_path / "lengths.json"
+    report = load_benchmark("babyai_solution_lengths").main(["--episodes", "3", "--output", str(out)])
+    assert json.loads(out.read_text()) == report
+    assert set(report["tasks"]) == {"goto", "pickup", "open", "putnext", "pick_up_seq_go_to"}
+    for row in report["tasks"].values():
+        assert row["episodes"] == 3 and row["unsolved_by_planner"] == 0
+        assert 1 <= row["median"] <= row["max"] <= row["env_cap"]   # every mission takes at least one action
+        assert 0.0 <= row["within_training_cap"] <= row["within_env_cap"] == 1.0
