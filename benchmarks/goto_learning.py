@@ -85,9 +85,9 @@ def step_cap(args) -> int:
 
 def expert_for(args):
     """The scripted hindsight expert of ``--env`` in the benchmark's phrasing."""
-    from ricol_trl.cli import expert_reflector
+    from ricol_trl.reflectors import make_reflector
 
-    return expert_reflector(args.env, args.style, args.unseen if args.env.startswith("babyai/") else None)
+    return make_reflector("expert", args.env, style=args.style, unseen=args.unseen if args.env.startswith("babyai/") else None)
 
 
 def _load(args):

@@ -92,9 +92,9 @@ def _lora(rank: int):
 
 
 def _reflector():
-    from ricol_trl.cli import expert_reflector
+    from ricol_trl.reflectors import make_reflector
 
-    return expert_reflector("babyai/goto", "action", "search")
+    return make_reflector("expert", "babyai/goto", style="action", unseen="search")
 
 
 def collect_rows(args) -> str:

@@ -47,7 +47,16 @@ __all__ = [
     "rwr_weights",
     "gigpo_advantages",
     "GIGPO_MODES",
+    "ESTIMATORS",
+    "REFLECTED_ESTIMATORS",
 ]
+
+#: every advantage estimator: RICL's in-context advantage, the expert ceiling (no advantage: pi*
+#: read off the scripted expert's optimal actions), plain distillation of the reflector's labels,
+#: and the return-based baselines
+ESTIMATORS = ("ricl", "expert", "labels", "monte_carlo", "rwr", "gigpo")
+#: the estimators that read a reflector's answers (the others read returns only)
+REFLECTED_ESTIMATORS = ("ricl", "expert", "labels")
 
 #: Rows of exponentiated log-probabilities must sum to 1 within this tolerance.
 PROB_SUM_ATOL = 1e-3

@@ -262,7 +262,7 @@ def run_train(argv: Sequence[str]) -> dict:
     """Parse ``ricol-trl train`` options (YAML, then flags), train, evaluate; return the figures."""
     parser = train_parser()
     script, config = parser.parse_args_into_dataclasses(args=_train_argv(parser, argv))
-    from .targets import REFLECTED_ESTIMATORS
+    from .advantages import REFLECTED_ESTIMATORS
     from .trainer import RICOLTrainer
 
     envs = [e.strip() for e in script.env.split(",") if e.strip()]

@@ -25,10 +25,11 @@ from typing import Any, Callable
 import datasets
 import torch
 
+from .advantages import REFLECTED_ESTIMATORS
 from .reflectors import ReflectionCache, reflect_dataset
 from .ricl import add_advantages, score_with_feedback
 from .scoring import ActionScorer
-from .targets import REFLECTED_ESTIMATORS, WEIGHTS_COLUMN, training_weights, zero_nonfinite
+from .targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from .trajectories import replace_columns
 
 __all__ = ["Iteration", "Scorers", "build_iteration", "FEEDBACK_COLUMN", "SCORING", "ESTIMATION"]

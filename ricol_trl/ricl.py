@@ -40,10 +40,9 @@ from typing import Sequence
 import datasets
 import torch
 
-from .advantages import gigpo_advantages, monte_carlo_advantages, ricl_advantages, token_ricl_advantages
+from .advantages import ESTIMATORS, gigpo_advantages, monte_carlo_advantages, ricl_advantages, token_ricl_advantages
 from .prompts import with_feedback
 from .scoring import ActionScorer, uniform_logprobs, unusable_scores
-from .targets import ESTIMATORS
 from .trajectories import replace_columns
 
 __all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS", "GIGPO_ANCHORS", "TEACHER_DTYPE"]

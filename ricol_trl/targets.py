@@ -31,16 +31,10 @@ from typing import Callable
 import datasets
 import torch
 
-from .advantages import expert_target, ricl_target, rwr_weights, tilted_target, token_awr_weights
+from .advantages import ESTIMATORS, expert_target, ricl_target, rwr_weights, tilted_target, token_awr_weights
 
-__all__ = ["ESTIMATORS", "REFLECTED_ESTIMATORS", "WEIGHTS_COLUMN", "training_weights", "zero_nonfinite"]
+__all__ = ["WEIGHTS_COLUMN", "training_weights", "zero_nonfinite"]
 
-#: every advantage estimator: RICL's in-context advantage, the expert ceiling (no advantage: pi*
-#: read off the scripted expert's optimal actions), plain distillation of the reflector's labels,
-#: and the return-based baselines
-ESTIMATORS = ("ricl", "expert", "labels", "monte_carlo", "rwr", "gigpo")
-#: the estimators that read a reflector's answers (the others read returns only)
-REFLECTED_ESTIMATORS = ("ricl", "expert", "labels")
 #: the column of a trained iteration's rows that holds each row's weights
 WEIGHTS_COLUMN = "train_weights"
 

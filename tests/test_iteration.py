@@ -11,7 +11,7 @@ from ricol_trl.models import make_tiny_model
 from ricol_trl.reflectors import BabyAIHindsightReflector, NoisyReflector, make_reflector
 from ricol_trl.rollout import ScoringPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer
-from ricol_trl.targets import ESTIMATORS
+from ricol_trl.advantages import ESTIMATORS
 
 from test_trainer import config, lora
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from ricol_trl.advantages import ricl_target, rwr_weights, tilted_target, token_awr_weights
-from ricol_trl.targets import ESTIMATORS, training_weights, zero_nonfinite
+from ricol_trl.advantages import ESTIMATORS
+from ricol_trl.targets import training_weights, zero_nonfinite
 
 
 def words(action: str) -> int:   # a stand-in tokenizer: one token per word
