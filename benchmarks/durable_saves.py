@@ -87,7 +87,8 @@ def main() -> None:
                 step += 1
                 trainer.state.global_step = step
                 started = time.perf_counter()
-                trainer._save_checkpoint(trainer.model, None)
+                trainer._save_checkpoint(trainer.model, None)   # the Trainer's save, then RICOL's seal (its on_save)
+                trainer._seal_checkpoint(folder / f"checkpoint-{step}")
                 times["checkpoint"][mode].append(time.perf_counter() - started)
         sizes = {"iteration_bytes": sum(p.stat().st_size for p in (folder / "trajectories" / "iteration-0001").rglob("*") if p.is_file()),
                  "checkpoint_bytes": sum(p.stat().st_size for p in (folder / "checkpoint-1").rglob("*") if p.is_file())}

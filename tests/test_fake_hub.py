@@ -149,6 +149,60 @@ def test_trainer_push_to_hub(fake_hub, tmp_path):
     _assert_only_fake_hub_was_used(fake_hub)
 
 
+# ---------------------------------------------------------------------------------------------- RICOLTrainer
+def _ricol_trainer(tmp_path, **overrides):
+    from peft import LoraConfig
+
+    from ricol_trl import RICOLConfig, RICOLTrainer
+    from ricol_trl.models import make_tiny_model
+    from ricol_trl.reflectors import KeyDoorHindsightReflector
+
+    model, tokenizer = make_tiny_model(seed=0)
+    values = dict(output_dir=str(tmp_path / "out"), num_iterations=1, episodes_per_iteration=2, num_envs=2,
+                  updates_per_iteration=1, max_episode_steps=4, per_device_train_batch_size=2, eval_episodes=0,
+                  learning_curve=False, disable_tqdm=True, use_cpu=True, seed=0, report_to="none",
+                  hub_model_id="user/ricol", hub_token="hf_dummy_token")
+    values.update(overrides)
+    return RICOLTrainer(model, args=RICOLConfig(**values), env="keydoor", reflector=KeyDoorHindsightReflector(),
+                        processing_class=tokenizer, peft_config=LoraConfig(r=2, lora_alpha=4, target_modules="all-linear"))
+
+
+def _commit_titles(hub: FakeHub, repo_id: str) -> list[str]:
+    return [commit["title"] for commit in reversed(hub.commits(repo_id))][1:]   # after the repo's initial commit
+
+
+@pytest.mark.parametrize("push_to_hub", [False, True])
+def test_ricol_trainer_push_leaves_the_trajectories_out_and_pushes_once(fake_hub, tmp_path, push_to_hub):
+    """push_to_hub() with args.push_to_hub (whose save_model() calls push_to_hub again) pushes once,
+    and so does save_model(); neither uploads the trajectories, the reflection cache or checkpoints."""
+    trainer = _ricol_trainer(tmp_path, push_to_hub=push_to_hub)
+    trainer.train()
+    out = tmp_path / "out"
+    assert (out / "trajectories").is_dir() and list(out.glob("reflections-*.jsonl"))
+    trainer.push_to_hub()
+    files = fake_hub.files("user/ricol")
+    assert {"adapter_model.safetensors", "adapter_config.json", "README.md"} <= set(files)
+    assert not any(path.startswith(("trajectories", "reflections", "checkpoint-")) for path in files), sorted(files)
+    assert _commit_titles(fake_hub, "user/ricol") == ["End of training"]
+    (out / "notes.txt").write_text("changed")   # so that a second push has something to commit
+    trainer.save_model()   # with args.push_to_hub it pushes (through push_to_hub), once
+    assert _commit_titles(fake_hub, "user/ricol") == ["End of training"] + (["Model save"] if push_to_hub else [])
+    assert not trainer._pushing
+    _assert_only_fake_hub_was_used(fake_hub)
+
+
+@pytest.mark.filterwarnings("ignore:It seems that you are about to commit a data file:UserWarning")
+def test_ricol_trainer_push_with_trajectories_is_the_trainers_own(fake_hub, tmp_path):
+    trainer = _ricol_trainer(tmp_path, push_to_hub=True, hub_push_trajectories=True)
+    trainer.train()
+    trainer.push_to_hub()
+    files = fake_hub.files("user/ricol")
+    assert "adapter_model.safetensors" in files
+    assert any(path.startswith("trajectories/iteration-0000/") for path in files), sorted(files)
+    assert _commit_titles(fake_hub, "user/ricol") == ["End of training"]
+    _assert_only_fake_hub_was_used(fake_hub)
+
+
 # ---------------------------------------------------------------------------------------------- protocol bits
 def test_lfs_multipart_upload_and_ranged_download(fake_hub):
     from huggingface_hub import HfApi, HfFileSystem, hf_hub_download

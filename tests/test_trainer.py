@@ -451,6 +451,102 @@ def test_resume_mid_iteration_reads_the_saved_vocabulary_teacher(tmp_path):
     assert same_adapters(reference, second)
 
 
+# ---------------------------------------------------------------------------------- checkpoints
+def test_checkpoints_are_sealed_before_the_older_ones_are_deleted(tmp_path):
+    from ricol_trl.trainer import last_complete_checkpoint
+    from ricol_trl.trainer.storage import CHECKPOINT_MANIFEST, complete_checkpoint
+
+    trainer = trainer_for(tmp_path, updates_per_iteration=4, save_strategy="steps", save_steps=1, save_total_limit=2)
+    # the Trainer gets no limit (it would delete right after writing, before the seal); RICOL keeps it
+    assert trainer.args.save_total_limit is None and trainer.args.sealed_save_total_limit == 2
+    out = tmp_path / "out"
+    at_seal, after_save = [], []
+    seal = trainer._seal_checkpoint
+
+    def recording_seal(folder):
+        at_seal.append((folder.name, sorted(p.name for p in out.glob("checkpoint-*"))))
+        seal(folder)
+
+    trainer._seal_checkpoint = recording_seal
+
+    class AfterSave(TrainerCallback):   # added after the trainer's own: sees each save finished
+        def on_save(self, args, state, control, **kwargs):
+            folder = out / f"checkpoint-{state.global_step}"
+            after_save.append((complete_checkpoint(folder, manifest_required=True),
+                               sorted(p.name for p in out.glob("checkpoint-*"))))
+
+    trainer.add_callback(AfterSave())
+    trainer.train()
+    # nothing was deleted before the new checkpoint was sealed ...
+    assert at_seal == [("checkpoint-1", ["checkpoint-1"]), ("checkpoint-2", ["checkpoint-1", "checkpoint-2"]),
+                       ("checkpoint-3", ["checkpoint-1", "checkpoint-2", "checkpoint-3"]),
+                       ("checkpoint-4", ["checkpoint-2", "checkpoint-3", "checkpoint-4"])]
+    # ... and after it, at most save_total_limit are left, the new one sealed
+    assert after_save == [(True, ["checkpoint-1"]), (True, ["checkpoint-1", "checkpoint-2"]),
+                          (True, ["checkpoint-2", "checkpoint-3"]), (True, ["checkpoint-3", "checkpoint-4"])]
+    assert (out / "README.md").exists()   # the model card, written with every checkpoint
+    # a resume passes over an unsealed checkpoint while a sealed one exists ...
+    (out / "checkpoint-4" / CHECKPOINT_MANIFEST).unlink()
+    with pytest.warns(UserWarning, match="checkpoint-4 is incomplete"):
+        assert last_complete_checkpoint(out) == out / "checkpoint-3"
+    resumed = trainer_for(tmp_path, updates_per_iteration=4, save_strategy="steps", save_steps=1, save_total_limit=2)
+    with pytest.warns(UserWarning, match="checkpoint-4 is incomplete"):
+        resumed.train(resume_from_checkpoint=True)
+    assert resumed.state.global_step == 4 and complete_checkpoint(out / "checkpoint-4", manifest_required=True)
+    # ... and with none sealed (a plain Trainer's checkpoints), takes the last whose trainer_state.json reads
+    for folder in out.glob("checkpoint-*"):
+        (folder / CHECKPOINT_MANIFEST).unlink()
+    assert last_complete_checkpoint(out) == out / "checkpoint-4"
+
+
+def test_save_total_limit_set_after_the_config_is_still_applied_after_the_seal(tmp_path):
+    trainer = trainer_for(tmp_path, updates_per_iteration=3, save_strategy="steps", save_steps=1)
+    trainer.args.set_save(strategy="steps", steps=1, total_limit=1)
+    trainer.train()
+    assert trainer.args.save_total_limit is None and trainer.args.sealed_save_total_limit == 1
+    assert sorted(p.name for p in (tmp_path / "out").glob("checkpoint-*")) == ["checkpoint-3"]
+    with pytest.raises(ValueError, match="same setting"):
+        config(tmp_path, save_total_limit=2, sealed_save_total_limit=3)
+
+
+@pytest.mark.parametrize("where", ["trainer", "seal"])
+def test_a_full_disk_during_a_checkpoint_stops_with_a_clear_error(tmp_path, monkeypatch, where):
+    import errno
+
+    from transformers.trainer_callback import TrainerState
+
+    from ricol_trl.trainer import storage
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if where == "trainer":   # the Trainer's own files: trainer_state.json, which it writes last
+        monkeypatch.setattr(TrainerState, "save_to_json", full)
+    else:                    # RICOL's manifest, once the Trainer's files are written
+        monkeypatch.setattr(storage, "seal_checkpoint", full)
+    trainer = trainer_for(tmp_path, updates_per_iteration=2)
+    trainer.add_callback(StopAt(1))   # a save decided by a callback after the trainer's own
+    # half a checkpoint is removed; one whose Trainer files are all written (unsealed, and no other
+    # checkpoint is sealed) is kept, and a resume would take it
+    last = "checkpoint-1" if where == "seal" else "none"
+    with pytest.raises(RuntimeError, match=rf"could not write checkpoint-1 \(No space left on device\); "
+                                           rf"the last complete checkpoint is {last} .*resume_from_checkpoint=True"):
+        trainer.train()
+    assert (tmp_path / "out" / "checkpoint-1").exists() == (where == "seal")
+
+
+def test_a_disk_error_outside_a_checkpoint_is_not_taken_for_one(tmp_path, monkeypatch):
+    import errno
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(RICOLTrainer, "compute_loss", full)
+    trainer = trainer_for(tmp_path, updates_per_iteration=2, save_strategy="steps", save_steps=1)
+    with pytest.raises(OSError, match="No space left on device"):
+        trainer.train()
+
+
 # ---------------------------------------------------------------------------------- hub
 def test_push_to_hub_uploads_adapter_and_model_card(tmp_path, fake_hub):
     trainer = trainer_for(tmp_path, push_to_hub=False, hub_model_id="user/ricol-goto", hub_token="hf_dummy_token")

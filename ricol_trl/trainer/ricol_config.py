@@ -7,7 +7,6 @@ import json
 import os
 from dataclasses import dataclass, field
 from datetime import timedelta
-from functools import cached_property
 from typing import Any
 
 from transformers import TrainingArguments
@@ -16,12 +15,12 @@ from ..advantages import GIGPO_MODES
 from ..losses import DISTILLATION_MODES, LOSS_TYPES
 from ..prompts import FEEDBACK_POSITIONS
 from ..ricl import GIGPO_ANCHORS
-from ..targets import ESTIMATORS
+from ..advantages import ESTIMATORS
 from ..reflectors.workers import WORKERS
 
 __all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
 
-#: the estimators ``advantage_estimator`` takes (:data:`ricol_trl.targets.ESTIMATORS`, the one list)
+#: the estimators ``advantage_estimator`` takes (:data:`ricol_trl.advantages.ESTIMATORS`, the one list)
 ADVANTAGE_ESTIMATORS = ESTIMATORS
 
 
@@ -223,6 +222,13 @@ class RICOLConfig(TrainingArguments):
         hub_push_trajectories (`bool`, defaults to `False`): ``push_to_hub`` also uploads
             ``output_dir/trajectories`` and the reflection cache (by default only the adapter,
             tokenizer, model card and learning curve go to the model repo).
+        sealed_save_total_limit (`int` or `None`, defaults to `None`): the most checkpoints kept,
+            as ``save_total_limit`` would: RICOL moves a ``save_total_limit`` given to the config
+            here and hands the Trainer ``None``, so that the Trainer deletes nothing itself; the
+            trainer deletes the oldest checkpoints (keeping the best one, as the Trainer does) only
+            once the new one is sealed (written in full, synced with ``durable_saves``, its
+            manifest last), so a kill or a full disk during a save always leaves a complete one.
+            Set either field (``save_total_limit``, as usual, or this one); ``None`` keeps them all.
 
     ``hub_token`` is never pickled (``training_args.bin`` in checkpoints holds ``None``); copies made
     with :mod:`copy` keep it.
@@ -288,6 +294,9 @@ class RICOLConfig(TrainingArguments):
     durable_saves: bool = field(default=True, metadata={"help": "fsync saves so they survive power loss."})
     model_init_kwargs: dict | None = field(default=None, metadata={"help": "from_pretrained keyword arguments."})
     hub_push_trajectories: bool = field(default=False, metadata={"help": "push_to_hub also uploads trajectories."})
+    sealed_save_total_limit: int | None = field(default=None, metadata={"help": (
+        "The most checkpoints kept (save_total_limit is moved here and the Trainer gets None): older ones are "
+        "deleted only after the new one is sealed.")})
 
     # TrainingArguments defaults that suit RICOL
     learning_rate: float = field(default=1e-3, metadata={"help": "Initial AdamW learning rate (LoRA)."})
@@ -296,17 +305,6 @@ class RICOLConfig(TrainingArguments):
     logging_steps: float = field(default=1, metadata={"help": "Log every X optimizer steps."})
     save_strategy: str = field(default="no", metadata={"help": "Checkpoint strategy ('no', 'steps', 'epoch')."})
     ddp_find_unused_parameters: bool | None = field(default=False, metadata={"help": "DDP's find_unused_parameters (every LoRA weight is used)."})
-
-    @cached_property
-    def _setup_devices(self):
-        # TrainingArguments passes ddp_timeout to the process group on GPUs but not with
-        # use_cpu=True (gloo keeps its 30 minutes): set the group up here first, with it, so a
-        # process that hangs stops the others after ddp_timeout seconds on every device
-        import torch.distributed as dist
-
-        if self.use_cpu and int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
-            dist.init_process_group(backend=self.ddp_backend or "gloo", timeout=timedelta(seconds=self.ddp_timeout))
-        return TrainingArguments._setup_devices.func(self)
 
     def __post_init__(self):
         for name in ("env_kwargs", "model_init_kwargs"):   # JSON strings from the command line
@@ -414,9 +412,28 @@ class RICOLConfig(TrainingArguments):
         if self.advantage_estimator in ("expert", "labels") and self.loss_type != "target":
             errors.append(f"advantage_estimator={self.advantage_estimator!r} gives pi* over the whole action set: "
                           "use loss_type='target'")
+        check(self.save_total_limit is None or self.sealed_save_total_limit is None
+              or self.save_total_limit == self.sealed_save_total_limit,
+              f"save_total_limit={self.save_total_limit!r} and sealed_save_total_limit={self.sealed_save_total_limit!r} "
+              "are the same setting: give one of them")
         if errors:
             raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
-        super().__post_init__()
+        if self.save_total_limit is not None:   # rotated by RICOLTrainer after the seal, not by the Trainer
+            self.sealed_save_total_limit, self.save_total_limit = self.save_total_limit, None
+        self._start_cpu_process_group()
+        super().__post_init__()   # sets the devices up (TrainingArguments.device): after the group exists
+
+    def _start_cpu_process_group(self) -> None:
+        """Start the process group of a multi-process ``use_cpu`` run with ``ddp_timeout``, before
+        ``TrainingArguments.__post_init__`` sets the devices up (which would start it itself).
+
+        TrainingArguments passes ``ddp_timeout`` to the process group on GPUs but not with
+        ``use_cpu=True`` (gloo keeps its 30 minutes): started here first, with it, a process that
+        hangs stops the others after ``ddp_timeout`` seconds on every device."""
+        import torch.distributed as dist
+
+        if self.use_cpu and int(os.environ.get("WORLD_SIZE", "1")) > 1 and dist.is_available() and not dist.is_initialized():
+            dist.init_process_group(backend=self.ddp_backend or "gloo", timeout=timedelta(seconds=self.ddp_timeout))
 
     # Checkpoints pickle the arguments (training_args.bin): the Hub token must not go with them.
     def __getstate__(self):

@@ -99,6 +99,63 @@ class _IterationSchedule(TrainerCallback):
         return control
 
 
+class _CheckpointSeal(TrainerCallback):
+    """Finish every checkpoint the Trainer writes, on every process (``on_save``): seal it
+    (:meth:`RICOLTrainer._seal_checkpoint`: each process syncs its RNG file, then the main one
+    writes the manifest), write the model card, and only then delete the oldest checkpoints beyond
+    ``sealed_save_total_limit`` (:func:`rotate_checkpoints`, which keeps the newest and the best),
+    so a kill, a power loss or a full disk during a save leaves the complete checkpoint before it.
+    The Trainer deletes none itself: :class:`RICOLConfig` hands it ``save_total_limit=None``.
+
+    It also tells whether a checkpoint is being written (:meth:`writing`), for
+    :meth:`RICOLTrainer.train` to turn a full or read-only disk met there into a clear error.
+    Added after the Trainer's default flow callback, which takes the save decision."""
+
+    def __init__(self, trainer: "RICOLTrainer"):
+        self.trainer = trainer
+        self.phase = "idle"   # "step" (an optimizer step), "decided" (after it: log, evaluate, save), "sealing"
+
+    def writing(self, control) -> bool:
+        """Whether a checkpoint is being written: being sealed here, or decided after the step that
+        just ended (``control.should_save``, which stays set until the Trainer's save is done) --
+        however late in that step's callbacks or evaluation the decision was taken."""
+        return self.phase == "sealing" or (self.phase == "decided" and control.should_save)
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        self.phase = "idle"
+        if args.save_total_limit is not None:   # set on the config after it was made (set_save, an assignment)
+            args.sealed_save_total_limit, args.save_total_limit = args.save_total_limit, None
+
+    def on_step_begin(self, args, state, control, **kwargs):
+        self.phase = "step"
+
+    def on_step_end(self, args, state, control, **kwargs):
+        self.phase = "decided"
+
+    def on_epoch_end(self, args, state, control, **kwargs):
+        self.phase = "decided"
+
+    def on_save(self, args, state, control, **kwargs):
+        self.phase = "sealing"
+        self.trainer._seal_checkpoint(Path(args.output_dir) / f"checkpoint-{state.global_step}")
+        self.trainer.create_model_card()
+        limit = args.sealed_save_total_limit
+        if limit is not None and args.should_save:
+            rotate_checkpoints(output_dir=str(args.output_dir), save_total_limit=limit,
+                               best_model_checkpoint=state.best_model_checkpoint, use_mtime=True)
+        self.phase = "idle"
+
+    def on_train_end(self, args, state, control, **kwargs):
+        # the Trainer's own last deletion, which sees save_total_limit=None: with a limit of 1 and
+        # a best checkpoint, only the best one is kept
+        best = state.best_model_checkpoint
+        if args.sealed_save_total_limit == 1 and best is not None and args.should_save and Path(best).is_dir():
+            for checkpoint in Path(args.output_dir).glob("checkpoint-*"):
+                if checkpoint.is_dir() and not checkpoint.samefile(best):
+                    shutil.rmtree(checkpoint, ignore_errors=True)
+        self.phase = "idle"
+
+
 class RICOLTrainer(Trainer):
     """Train an LLM agent with RICOL (Chen et al., NeurIPS 2025) on LoRA adapters.
 
@@ -217,6 +274,9 @@ class RICOLTrainer(Trainer):
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
         self.add_callback(_NonFiniteGradientGuard(self))
         self.add_callback(_IterationSchedule(self))
+        self._checkpoint_seal = _CheckpointSeal(self)   # after DefaultFlowCallback, which decides the saves
+        self.add_callback(self._checkpoint_seal)
+        self._pushing = False   # inside push_to_hub (its save_model() would push again)
 
     # ------------------------------------------------------------------ the iteration
     def _iteration_path(self, iteration: int) -> Path:
@@ -566,7 +626,10 @@ class RICOLTrainer(Trainer):
 
         A fresh run (no ``resume_from_checkpoint``) in an ``output_dir`` that already holds an
         earlier run's trajectories moves them aside to ``trajectories-previous-<time>`` (with a
-        warning) instead of reusing or deleting them."""
+        warning) instead of reusing or deleting them.
+
+        A checkpoint save that meets a full or read-only disk stops the run with a ``RuntimeError``
+        naming the last complete checkpoint, the half-written one removed."""
         saved = self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir())
         if isinstance(resume_from_checkpoint, str) and resume_from_checkpoint.lower() in ("true", "last"):
             resume_from_checkpoint = True   # from the command line / YAML
@@ -587,8 +650,14 @@ class RICOLTrainer(Trainer):
                 warnings.warn(f"{self.trajectories_dir} holds an earlier run's iterations; moved to {aside.name}")
                 os.replace(self.trajectories_dir, aside)
             self.accelerator.wait_for_everyone()
-        output = super().train(resume_from_checkpoint=resume_from_checkpoint, trial=trial,
-                               ignore_keys_for_eval=ignore_keys_for_eval, **kwargs)
+        try:
+            output = super().train(resume_from_checkpoint=resume_from_checkpoint, trial=trial,
+                                   ignore_keys_for_eval=ignore_keys_for_eval, **kwargs)
+        except Exception as error:  # noqa: BLE001 -- re-raised unless a checkpoint met a full or read-only disk
+            failure = self._checkpoint_failure(error)
+            if failure is None:
+                raise
+            raise failure from error
         self._finish_iteration()
         if self.args.learning_curve and self.is_world_process_zero():
             self.plot_learning_curve()
@@ -670,7 +739,12 @@ class RICOLTrainer(Trainer):
                     token: str | None = None, revision: str | None = None, private: bool | None = None, **kwargs):
         """``Trainer.push_to_hub`` (adapter, tokenizer, model card), leaving out the trajectories and
         the reflection cache unless ``hub_push_trajectories`` (a run's rows can be far larger than
-        its adapter; push them as a dataset with ``load_trajectories``/``push_to_hub`` instead)."""
+        its adapter; push them as a dataset with ``load_trajectories``/``push_to_hub`` instead).
+
+        With ``args.push_to_hub``, :meth:`save_model` pushes (this method) too: a call from inside a
+        push is a no-op (the push under way uploads), and ``save_model()`` pushes once."""
+        if self._pushing:   # save_model() below, with args.push_to_hub: the push under way uploads
+            return None
         if self.args.hub_push_trajectories:
             return super().push_to_hub(commit_message, blocking, token, revision, private, **kwargs)
         # Trainer.push_to_hub uploads output_dir with a fixed ignore list and takes no argument to
@@ -681,52 +755,51 @@ class RICOLTrainer(Trainer):
         token = token if token is not None else self.args.hub_token
         if self.hub_model_id is None:
             self.init_hf_repo(token=token, private=private)
-        self.save_model(_internal_call=True)
+        self._pushing = True
+        try:
+            self.save_model()   # every process (the main one writes); with args.push_to_hub it calls this method
+        finally:
+            self._pushing = False
         if not self.is_world_process_zero():
             return None
         model_name = kwargs.pop("model_name", None) or self.hub_model_id.split("/")[-1]
         self.create_model_card(model_name=model_name, **kwargs)
-        self._finish_current_push()
+        pending = getattr(self, "push_in_progress", None)   # a checkpoint's push (args.push_to_hub)
+        if pending is not None and not pending.is_done():
+            pending.wait_until_done()
         return upload_folder(repo_id=self.hub_model_id, folder_path=self.args.output_dir, commit_message=commit_message,
                              token=token, run_as_future=not blocking, revision=revision or self.args.hub_revision,
                              ignore_patterns=["_*", "checkpoint-*", "trajectories*", "reflections-*.jsonl"])
 
-    def _save_checkpoint(self, model, trial):
-        run_dir = Path(self._get_output_dir(trial=trial))
-        folder = run_dir / f"checkpoint-{self.state.global_step}"
-        limit = self.args.save_total_limit
-        try:
-            self.create_model_card()
-            # the Trainer deletes older checkpoints (save_total_limit) right after writing this one:
-            # that waits here until this one is durable and sealed by its manifest
-            self.args.save_total_limit = None
-            try:
-                super()._save_checkpoint(model, trial)
-            finally:
-                self.args.save_total_limit = limit
-            self._seal_checkpoint(folder)
-            if limit is not None and self.args.should_save:
-                rotate_checkpoints(output_dir=str(run_dir), save_total_limit=limit,
-                                   best_model_checkpoint=self.state.best_model_checkpoint, use_mtime=True)
-        except Exception as error:  # noqa: BLE001 -- re-raised unless it is a full or read-only disk
-            problem = storage.disk_failure(error, folder)
-            if problem is None:
-                raise
-            if self.is_world_process_zero() and folder.exists() and not storage.complete_checkpoint(folder):
-                shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
-            last = last_complete_checkpoint(self.args.output_dir)
-            raise RuntimeError(
-                f"could not write {folder.name} ({problem}); "
-                f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
-                "free space (or fix the folder) and rerun with resume_from_checkpoint=True") from error
+    def _checkpoint_failure(self, error: BaseException) -> RuntimeError | None:
+        """The clear error of a checkpoint save that met a full or read-only disk
+        (:func:`storage.disk_failure`), once the half-written checkpoint is removed; ``None`` for
+        any other error, or one raised while no checkpoint was being written."""
+        if not self._checkpoint_seal.writing(self.control):
+            return None
+        folder = Path(self.args.output_dir) / f"checkpoint-{self.state.global_step}"
+        problem = storage.disk_failure(error, folder)
+        if problem is None:
+            return None
+        if self.is_world_process_zero() and folder.exists() and not storage.complete_checkpoint(folder):
+            shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
+        last = last_complete_checkpoint(self.args.output_dir)
+        return RuntimeError(
+            f"could not write {folder.name} ({problem}); "
+            f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
+            "free space (or fix the folder) and rerun with resume_from_checkpoint=True")
 
     def _seal_checkpoint(self, folder: Path) -> None:
-        """Make the checkpoint just written durable and complete: every process syncs its own RNG
-        file, then the main one seals the folder (:func:`storage.seal_checkpoint`)."""
+        """Make the checkpoint just written durable and complete (called on every process, from
+        :class:`_CheckpointSeal`'s ``on_save``): every process syncs its own RNG file, then the main
+        one seals the folder (:func:`storage.seal_checkpoint`)."""
         if self.args.durable_saves and not self.args.should_save:
             own = folder / f"rng_state_{self.args.process_index}.pth"
             if own.is_file():
                 fsync_file(own)
         self.accelerator.wait_for_everyone()   # every process's files are in the folder
         if self.args.should_save:
+            if not folder.is_dir():   # saved elsewhere (a hyperparameter search's run folder)
+                warnings.warn(f"{folder} not found: the checkpoint just saved is not sealed")
+                return
             storage.seal_checkpoint(folder, durable=self.args.durable_saves)
