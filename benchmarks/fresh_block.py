@@ -89,8 +89,10 @@ def report(args) -> dict:
         seeds = []
         for seed in args.seeds:
             run_dir = Path(args.workdir) / condition / f"seed{seed}"
+            # the evaluations that have finished (a seed may be evaluated in one acting precision only)
             tests = {p: run_dir / f"eval_test_{p}" / "summary.json" for p in args.eval_precisions}
-            if not (run_dir / "summary.json").exists() or not all(t.exists() for t in tests.values()):
+            tests = {p: t for p, t in tests.items() if t.exists()}
+            if not (run_dir / "summary.json").exists() or not tests:
                 continue
             summary = json.loads((run_dir / "summary.json").read_text())
             evaluations = {p: json.loads(t.read_text()) for p, t in tests.items()}
@@ -106,14 +108,16 @@ def report(args) -> dict:
                 **{k: round(v, 1) for k, v in times.items()},
             })
         entry: dict = {"seeds": seeds}
-        for precision in args.eval_precisions if seeds else []:   # one summary per precision it acts in
-            rates = [s["test_success"][precision] for s in seeds]
-            episodes = args.episodes * len(seeds)
+        for precision in args.eval_precisions:   # one summary per precision it acts in, over the seeds evaluated so
+            rates = [s["test_success"][precision] for s in seeds if precision in s["test_success"]]
+            if not rates:
+                continue
+            episodes = args.episodes * len(rates)
             pooled = sum(rates) / len(rates)
             figures = {"pooled": {"rate": pooled, "episodes": episodes, "wilson": list(success_interval(pooled, episodes))}}
-            if len(seeds) >= 2:
+            if len(rates) >= 2:
                 mean, low, high = seed_interval(rates)
-                figures["seed_mean"] = {"rate": mean, "t_interval": [low, high], "n_seeds": len(seeds)}
+                figures["seed_mean"] = {"rate": mean, "t_interval": [low, high], "n_seeds": len(rates)}
             entry[f"acting_{precision}"] = figures
         table[condition] = entry
     result = {
