@@ -1,5 +1,7 @@
-"""What the trainer measures besides the loss: an iteration's metrics, how well an update fits pi*,
-the policy's agreement with the reflector on held-out states, and its KL to the base model.
+"""What the trainer measures besides the loss: an iteration's metrics (and the record saved with
+it), an evaluation's, the loss parts of a training log, how well an update fits pi*, the policy's
+agreement with the reflector on held-out states, its KL to the base model, and how often the score
+memo answered.
 
 Each is a function of values handed in (rows, scorers, a reduction over processes) and returns a
 dict of metrics; :class:`~ricol_trl.trainer.RICOLTrainer` calls them and logs what they return.
@@ -9,6 +11,7 @@ dict of metrics; :class:`~ricol_trl.trainer.RICOLTrainer` calls them and logs wh
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, Callable
 
 import datasets
@@ -17,11 +20,12 @@ import torch
 from ..losses import packed_action_logprobs
 from ..reflectors import reflect_dataset
 from ..rollout import RandomPolicy, collect_rollouts
-from ..scoring import ActionScorer
+from ..scoring import ActionScorer, ScoreMemo
 from ..trajectories import summarize
 
-__all__ = ["iteration_metrics", "policy_column", "fit_sample", "fit_kl", "fit_after", "agreement_states",
-           "agreement", "kl_to_base", "KL_STATES", "AGREEMENT_SEED_OFFSET", "AGREEMENT_STATES_PER_EPISODE"]
+__all__ = ["iteration_metrics", "iteration_record", "evaluation_metrics", "step_log", "policy_column", "fit_sample",
+           "fit_kl", "fit_after", "agreement_states", "held_out_states", "agreement", "kl_to_base", "memo_counts",
+           "memo_metrics", "KL_STATES", "AGREEMENT_SEED_OFFSET", "AGREEMENT_STATES_PER_EPISODE"]
 
 KL_STATES = 32   # states per iteration on which the KL to the base policy and the fit are measured
 AGREEMENT_SEED_OFFSET = 500_000   # held-out agreement states are reset from eval_seed + this
@@ -74,6 +78,42 @@ def iteration_metrics(data: datasets.Dataset, counts: dict[str, int], reduce_sum
         "nonfinite_fallbacks": fallbacks,
         "nonfinite_rows": nonfinite_rows,
     }
+
+
+def iteration_record(iteration: int, update_steps: int, rows: int, metrics: dict[str, float],
+                     kl: dict[str, float], times: dict[str, float], agreement: dict[str, float],
+                     fit_rows: list[dict]) -> dict:
+    """An iteration's record (its saved ``metrics.json``): its number, ``update_steps``, trainable
+    ``rows``, the :func:`iteration_metrics`, :func:`kl_to_base`, times and :func:`agreement`
+    metrics, and ``fit/kl_target_before`` (:func:`fit_kl` of pi_k on the ``fit_rows``, when any)."""
+    record = {"iteration": iteration, "update_steps": update_steps, "rows": rows, **metrics, **kl, **times, **agreement}
+    if fit_rows:
+        record["fit/kl_target_before"] = fit_kl(fit_rows, [r["logp_before"] for r in fit_rows])
+    return record
+
+
+def evaluation_metrics(stats: dict[str, float], agreement: dict[str, float], prefix: str) -> dict[str, float]:
+    """An evaluation's metrics, named ``<prefix>_<name>``: the episodes, environment steps, success
+    rate, mean return and length and invalid-action rate of its :func:`iteration_metrics`
+    ``stats``, then the ``agreement`` metrics (``/`` written ``_``)."""
+    keep = ("episodes", "env_steps", "success_rate", "mean_return", "mean_length", "invalid_action_rate")
+    metrics = {f"{prefix}_{k}": stats[k] for k in keep}
+    for name, value in agreement.items():
+        metrics[f"{prefix}_{name.replace('/', '_')}"] = value
+    return metrics
+
+
+def step_log(step_metrics: dict[str, list[float]], skipped_steps: int, skipped_updates: int) -> dict[str, float]:
+    """What a training log adds to the Trainer's loss: the mean of each loss part recorded since
+    the last log (``step_metrics``, parts without values left out), and the counts of micro-batches
+    (``skipped_nonfinite_steps``) and optimizer steps (``skipped_nonfinite_updates``) skipped for
+    NaN/inf so far, when not 0."""
+    logs = {name: sum(values) / len(values) for name, values in step_metrics.items() if values}
+    if skipped_steps:
+        logs["skipped_nonfinite_steps"] = skipped_steps
+    if skipped_updates:
+        logs["skipped_nonfinite_updates"] = skipped_updates
+    return logs
 
 
 def policy_column(data: datasets.Dataset) -> str | None:
@@ -155,6 +195,18 @@ def agreement_states(args, reflector: Any, env: Any) -> datasets.Dataset:
     return data.select(picked[:n]).select_columns(["prompt", "actions", "optimal_actions"])
 
 
+def held_out_states(args, reflector: Any, env: Any) -> datasets.Dataset:
+    """:func:`agreement_states`, or an empty dataset with a warning when there is no
+    ``reflector`` or ``env`` to build it from, or the reflector reports no optimal actions."""
+    if reflector is None or env is None:
+        warnings.warn("agreement_states needs a reflector that reports optimal_actions and an environment; skipped")
+        return datasets.Dataset.from_dict({})
+    states = agreement_states(args, reflector, env)
+    if not len(states):
+        warnings.warn("agreement_states: the reflector reports no optimal_actions on the held-out states; skipped")
+    return states
+
+
 def agreement(scorer: ActionScorer, states: datasets.Dataset) -> dict[str, float]:
     """The policy of ``scorer`` on ``states`` (:func:`agreement_states`): ``agreement/p_optimal``
     (mean pi(optimal set)), ``agreement/argmax`` (fraction of states whose greedy action is
@@ -190,3 +242,19 @@ def kl_to_base(scorer: ActionScorer, data: datasets.Dataset, reduce_sum: Reduce 
         total += float((p.exp() * (p - reference[b, : len(current)])).sum())
     total, count = _summed([total, float(len(rows))], reduce_sum)
     return {"kl_to_base": total / count}
+
+
+# ------------------------------------------------------------------ the score memo
+def memo_counts(memo: ScoreMemo | None) -> tuple[int, int]:
+    """``(hits, misses)`` of ``memo``'s lookups so far (``(0, 0)`` without a memo)."""
+    return (memo.hits, memo.misses) if memo is not None else (0, 0)
+
+
+def memo_metrics(memo: ScoreMemo | None, before: tuple[int, int]) -> dict[str, float]:
+    """``score_memo/hits``, ``/misses`` and ``/hit_rate`` of ``memo``'s lookups since ``before``
+    (:func:`memo_counts`): how many states were read back instead of scored. Empty without a memo."""
+    if memo is None:
+        return {}
+    hits, misses = (now - then for now, then in zip(memo_counts(memo), before))
+    return {"score_memo/hits": float(hits), "score_memo/misses": float(misses),
+            "score_memo/hit_rate": hits / (hits + misses) if hits + misses else 0.0}

@@ -12,12 +12,15 @@ import torch
 from transformers import set_seed
 
 from ..envs import make_env
-from ..iteration import FEEDBACK_COLUMN
+from ..iteration import FEEDBACK_COLUMN, Scorers
 from ..models import CHATML_TEMPLATE, load_model
+from ..scoring import ActionScorer, ScoreMemo, preferred_precision
 from ..trajectories import validate_trajectories
 from . import schedule
+from .ricol_config import RICOLConfig
 
-__all__ = ["check_data", "prepare_model", "resolve_icl_scorer", "check_environments"]
+__all__ = ["check_config", "check_data", "prepare_model", "resolve_icl_scorer", "make_scorers", "check_evaluation",
+           "check_environments"]
 
 #: what each reflected estimator asks of a reflector when the rows lack it
 _REFLECTOR_NEEDED = {
@@ -28,6 +31,15 @@ _REFLECTOR_NEEDED = {
     "labels": "advantage_estimator='labels' needs a reflector that names actions (e.g. make_reflector('trajectory', "
               "env_id)), or a train_dataset with a 'feedback_action' column",
 }
+
+
+def check_config(args: Any) -> RICOLConfig:
+    """The run's configuration: ``args``, or ``RICOLConfig("ricol-output")`` for ``None``; anything
+    but a :class:`RICOLConfig` is refused."""
+    args = args if args is not None else RICOLConfig("ricol-output")
+    if not isinstance(args, RICOLConfig):
+        raise TypeError(f"args must be a RICOLConfig, got {type(args).__name__}")
+    return args
 
 
 def check_data(args, env: Any, reflector: Any, train_dataset: datasets.Dataset | None) -> None:
@@ -93,6 +105,30 @@ def resolve_icl_scorer(args, model: Any) -> str:
     if args.icl_scorer != "auto":
         return args.icl_scorer
     return "reference" if args.loss_type == "target" and adapters else "policy"
+
+
+def make_scorers(model: Any, tokenizer: Any, args, memo: ScoreMemo | None, icl_scorer: str) -> Scorers:
+    """The run's scorers on ``model``, sharing ``memo``: the acting one in ``scoring_precision``
+    ("auto" resolved by the scorer, on the model's device), and the critic (the target's forwards:
+    in-context scoring, pi_k) in ``critic_precision`` -- the acting scorer itself when the two
+    precisions agree, else a second one on the same model."""
+    policy = ActionScorer(model, tokenizer, temperature=args.rollout_temperature, batch_size=args.scoring_batch_size,
+                          precision=args.scoring_precision, memo=memo)
+    critic_precision = (args.critic_precision if args.critic_precision != "auto"
+                        else preferred_precision(policy.device))
+    critic = policy if critic_precision == policy.precision else ActionScorer(
+        model, tokenizer, temperature=args.rollout_temperature, batch_size=args.scoring_batch_size,
+        precision=critic_precision, memo=memo)
+    return Scorers(policy=policy, critic=critic, icl_scorer=icl_scorer)
+
+
+def check_evaluation(eval_env: Any, eval_episodes: int) -> None:
+    """Refuse an evaluation with no environment to play (offline training without ``eval_env``)
+    or no episodes."""
+    if eval_env is None:
+        raise ValueError("evaluate() needs eval_env= or env= (offline training has no environment to play)")
+    if eval_episodes < 1:
+        raise ValueError("eval_episodes is 0: nothing to evaluate")
 
 
 def check_environments(args, env: Any, eval_env: Any, offline: bool) -> dict[str, int | None]:

@@ -1,15 +1,21 @@
-"""What a RICOL run reports: the learning-curve plot and the model card.
+"""What a RICOL run reports: the learning-curve plot and the model card, and the upload of its
+folder to the Hub.
 
-Both are built from values the trainer hands over (the saved iteration records, the greedy
-evaluations, the Trainer's log history), so they can be rebuilt from a finished run's folder.
+The plot and the card are built from values the trainer hands over (the saved iteration records,
+the greedy evaluations, the Trainer's log history), so they can be rebuilt from a finished run's
+folder.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
-__all__ = ["PAPER_TITLE", "PAPER_ARXIV_ID", "CITATION", "plot_learning_curve", "model_card", "evaluation_lines", "env_name"]
+from .storage import HUB_IGNORE_PATTERNS
+
+__all__ = ["PAPER_TITLE", "PAPER_ARXIV_ID", "CITATION", "plot_learning_curve", "model_card", "write_model_card",
+           "evaluation_lines", "env_name", "upload_run"]
 
 PAPER_TITLE = "Retrospective In-Context Learning for Temporal Credit Assignment with Large Language Models"
 PAPER_ARXIV_ID = "2602.17497"
@@ -116,6 +122,29 @@ def model_card(*, name: str, library: str, base_model: str | None, tags: list[st
     return "\n".join(lines)
 
 
+def write_model_card(args, *, name: str | None, tags: str | list[str] | None, own_tags: list[str], peft: bool,
+                     base_model: str | None, env, reflector, records: list[dict], log_history: list[dict]) -> Path:
+    """Write the :func:`model_card` of a run configured by ``args`` to ``args.output_dir/README.md``
+    and return its path: named ``name`` (default: the folder's name), tagged with ``own_tags``,
+    ``tags`` and, for adapters (``peft``), ``lora`` and ``peft``; the figures of the saved
+    iteration ``records``, the evaluations of the Trainer's ``log_history``
+    (:func:`evaluation_lines`), and the learning curve when ``learning_curve.png`` is there."""
+    tags = [tags] if isinstance(tags, str) else list(tags or [])
+    tags = sorted(set(own_tags + tags + (["lora", "peft"] if peft else [])))
+    card = model_card(
+        name=name or Path(args.output_dir).name, library="peft" if peft else "transformers",
+        base_model=base_model, tags=tags, env_name=env_name(env), records=records,
+        num_iterations=args.num_iterations, episodes_per_iteration=args.episodes_per_iteration,
+        estimator=args.advantage_estimator, loss_type=args.loss_type, alpha=args.alpha, beta=args.beta,
+        reflector=type(reflector).__name__ if reflector is not None else "none",
+        evaluations=evaluation_lines(log_history), eval_seed=args.eval_seed,
+        learning_curve=(Path(args.output_dir) / "learning_curve.png").exists())
+    os.makedirs(args.output_dir, exist_ok=True)
+    path = Path(args.output_dir, "README.md")
+    path.write_text(card)
+    return path
+
+
 def env_name(env) -> str:
     """A run's environments as text: ids as given, factories by name; "offline trajectories"
     without any."""
@@ -123,3 +152,17 @@ def env_name(env) -> str:
     if isinstance(env, (list, tuple)):
         return ", ".join(e if isinstance(e, str) else getattr(e, "__name__", type(e).__name__) for e in env)
     return env if isinstance(env, str) else getattr(env, "__name__", type(env).__name__)
+
+
+def upload_run(output_dir: str | os.PathLike, repo_id: str, *, commit_message: str | None, token: str | None,
+               blocking: bool, revision: str | None, pending: Any = None) -> Any:
+    """Upload ``output_dir`` to the Hub repository ``repo_id`` (``huggingface_hub.upload_folder``)
+    without :data:`~ricol_trl.trainer.storage.HUB_IGNORE_PATTERNS`, once the ``pending`` push (a
+    checkpoint's, when not done) has finished; in the background unless ``blocking``. Returns what
+    ``upload_folder`` returns."""
+    from huggingface_hub import upload_folder
+
+    if pending is not None and not pending.is_done():
+        pending.wait_until_done()
+    return upload_folder(repo_id=repo_id, folder_path=output_dir, commit_message=commit_message, token=token,
+                         run_as_future=not blocking, revision=revision, ignore_patterns=HUB_IGNORE_PATTERNS)

@@ -307,7 +307,19 @@ class RICOLConfig(TrainingArguments):
     ddp_find_unused_parameters: bool | None = field(default=False, metadata={"help": "DDP's find_unused_parameters (every LoRA weight is used)."})
 
     def __post_init__(self):
-        for name in ("env_kwargs", "model_init_kwargs"):   # JSON strings from the command line
+        self._parse_json_mappings()
+        errors = self._value_errors() + self._combination_errors()
+        if errors:
+            raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
+        if self.save_total_limit is not None:   # rotated by RICOLTrainer after the seal, not by the Trainer
+            self.sealed_save_total_limit, self.save_total_limit = self.save_total_limit, None
+        self._start_cpu_process_group()
+        super().__post_init__()   # sets the devices up (TrainingArguments.device): after the group exists
+
+    def _parse_json_mappings(self) -> None:
+        """``env_kwargs`` and ``model_init_kwargs`` given as JSON strings (from the command line)
+        parsed; either must be a mapping (or ``None``), else ``ValueError``."""
+        for name in ("env_kwargs", "model_init_kwargs"):
             value = getattr(self, name)
             if isinstance(value, str):
                 try:
@@ -316,6 +328,9 @@ class RICOLConfig(TrainingArguments):
                     raise ValueError(f"{name} must be a mapping (JSON on the command line): {error}") from None
             if getattr(self, name) is not None and not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a mapping, got {type(getattr(self, name)).__name__}")
+
+    def _value_errors(self) -> list[str]:
+        """What is wrong with each setting on its own: counts, ranges and choices."""
         errors = []
 
         def check(ok: bool, message: str) -> None:
@@ -383,6 +398,17 @@ class RICOLConfig(TrainingArguments):
               f"distillation_alpha must be in [0, 1], got {self.distillation_alpha!r}")
         check(self.distillation_is_clip is None or (_number(self.distillation_is_clip) and self.distillation_is_clip > 0),
               f"distillation_is_clip must be None or > 0, got {self.distillation_is_clip!r}")
+        return errors
+
+    def _combination_errors(self) -> list[str]:
+        """What is wrong with settings together: an estimator and a loss that do not fit, a group
+        layout, the self-distillation options, the two names of the checkpoint limit."""
+        errors = []
+
+        def check(ok: bool, message: str) -> None:
+            if not ok:
+                errors.append(message)
+
         if self.advantage_estimator in ("monte_carlo", "rwr", "gigpo") and self.loss_type == "target":
             errors.append(
                 f"advantage_estimator={self.advantage_estimator!r} gives only the taken action's advantage; "
@@ -416,12 +442,7 @@ class RICOLConfig(TrainingArguments):
               or self.save_total_limit == self.sealed_save_total_limit,
               f"save_total_limit={self.save_total_limit!r} and sealed_save_total_limit={self.sealed_save_total_limit!r} "
               "are the same setting: give one of them")
-        if errors:
-            raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
-        if self.save_total_limit is not None:   # rotated by RICOLTrainer after the seal, not by the Trainer
-            self.sealed_save_total_limit, self.save_total_limit = self.save_total_limit, None
-        self._start_cpu_process_group()
-        super().__post_init__()   # sets the devices up (TrainingArguments.device): after the group exists
+        return errors
 
     def _start_cpu_process_group(self) -> None:
         """Start the process group of a multi-process ``use_cpu`` run with ``ddp_timeout``, before

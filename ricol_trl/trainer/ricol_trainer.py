@@ -21,8 +21,6 @@ the iteration it stopped in and continues mid-pass with the same micro-batches.
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import shutil
 import time
@@ -33,29 +31,18 @@ from typing import Any
 import datasets
 import torch
 from transformers import PreTrainedModel, Trainer, TrainerCallback
-from accelerate.utils import DistributedType, gather_object
+from accelerate.utils import DistributedType
 from transformers.trainer_utils import rotate_checkpoints
 
-from ..durability import fsync_file
-from ..iteration import Iteration, Scorers, build_iteration
-from ..losses import target_loss_backward
+from ..iteration import Iteration, build_iteration
 from ..reflectors import ReflectionCache
 from ..rollout import Rollout, ScoringPolicy, run_rollouts
-from ..scoring import ActionScorer, ScoreMemo, encode_prompt, preferred_precision
-from ..targets import WEIGHTS_COLUMN
 from ..trajectories import FEATURES
 from . import diagnostics, inputs, reporting, schedule, storage, update
 from .ricol_config import RICOLConfig
 from .storage import last_complete_checkpoint
 
 __all__ = ["RICOLTrainer", "last_complete_checkpoint"]
-
-
-
-def _finite(values: list[float]) -> list[float]:
-    """``values`` with NaN/inf replaced by 0 (a row with unusable scores trains with weight 0, but
-    a NaN times 0 would still be NaN)."""
-    return [v if math.isfinite(v) else 0.0 for v in values]
 
 
 class _NonFiniteGradientGuard(TrainerCallback):
@@ -201,9 +188,7 @@ class RICOLTrainer(Trainer):
         callbacks: list[TrainerCallback] | None = None,
         optimizers: tuple = (None, None),
     ):
-        args = args if args is not None else RICOLConfig("ricol-output")
-        if not isinstance(args, RICOLConfig):
-            raise TypeError(f"args must be a RICOLConfig, got {type(args).__name__}")
+        args = inputs.check_config(args)
         inputs.check_data(args, env, reflector, train_dataset)
         model, processing_class, self.model_id = inputs.prepare_model(model, args, processing_class, peft_config,
                                                                       self._tag_names)
@@ -220,37 +205,16 @@ class RICOLTrainer(Trainer):
         # _IterationSchedule stops the loop after the last iteration
         args.max_steps = schedule.max_steps_bound(args, env, len(train_dataset) if train_dataset is not None else None,
                                                  step_caps)
-        per_step = args.per_device_train_batch_size * args.gradient_accumulation_steps * args.world_size
-        pacer = schedule.PacingDataset(args.max_steps * per_step)
-        eval_pacer = schedule.PacingDataset(1) if args.eval_strategy != "no" else None
+        pacer, eval_pacer = schedule.pacing_datasets(args)
         args.remove_unused_columns = False  # the pacer's one column is not a model input
-        super().__init__(
-            model=model,
-            args=args,
-            data_collator=schedule.collate_pacing,
-            train_dataset=pacer,
-            eval_dataset=eval_pacer,
-            processing_class=processing_class,
-            callbacks=callbacks,
-            optimizers=optimizers,
-        )
+        super().__init__(model=model, args=args, data_collator=schedule.collate_pacing, train_dataset=pacer,
+                         eval_dataset=eval_pacer, processing_class=processing_class, callbacks=callbacks,
+                         optimizers=optimizers)
         #: scores kept across calls, iterations and (saved with the run) resumes: :class:`ScoreMemo`
-        self.score_memo = ScoreMemo(args.score_memo_size) if args.score_memo_size else None
-        if self.score_memo is not None:
-            self.score_memo.load(self._score_memo_path())
-        self.scorer = ActionScorer(   # precision "auto" is resolved by the scorer, on the model's device
-            self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=args.scoring_precision, memo=self.score_memo,
-        )
-        #: the scorer of the target's forwards (in-context scoring, pi_k): the acting scorer when
-        #: the two precisions agree, else a second one on the same model
-        critic_precision = (args.critic_precision if args.critic_precision != "auto"
-                            else preferred_precision(self.scorer.device))
-        self.critic_scorer = self.scorer if critic_precision == self.scorer.precision else ActionScorer(
-            self.model, processing_class, temperature=args.rollout_temperature,
-            batch_size=args.scoring_batch_size, precision=critic_precision, memo=self.score_memo,
-        )
-        self.scorers = Scorers(policy=self.scorer, critic=self.critic_scorer, icl_scorer=self.icl_scorer)
+        self.score_memo = storage.load_score_memo(self._score_memo_path(), args.score_memo_size)
+        #: the acting scorer (pi_k) and the critic's (the target's forwards; the same one when the precisions agree)
+        self.scorers = inputs.make_scorers(self.model, processing_class, args, self.score_memo, self.icl_scorer)
+        self.scorer, self.critic_scorer = self.scorers.policy, self.scorers.critic
         self.trajectories_dir = Path(args.output_dir) / "trajectories"
         self._buffer: list[dict] | None = None
         self._buffer_iteration: int | None = None
@@ -266,9 +230,8 @@ class RICOLTrainer(Trainer):
         self.skipped_nonfinite_updates = 0    # optimizer steps whose gradient was NaN/inf
         #: reflections kept across iterations (the file) and resumes: in memory at least
         #: REFLECTION_CACHE_ENTRIES, and room for a few iterations
-        self._reflection_cache = ReflectionCache(
-            Path(args.output_dir) / f"reflections-rank{args.process_index}.jsonl",
-            max_entries=self.REFLECTION_CACHE_ENTRIES) if reflector is not None else None
+        self._reflection_cache = ReflectionCache(storage.reflections_path(args.output_dir, args.process_index),
+                                                 max_entries=self.REFLECTION_CACHE_ENTRIES) if reflector is not None else None
         self._agreement_data: datasets.Dataset | None = None
         self._fit_rows: list[dict] = []   # a few trained rows, to measure KL(pi* || pi_theta) after the update
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
@@ -280,8 +243,7 @@ class RICOLTrainer(Trainer):
 
     # ------------------------------------------------------------------ the iteration
     def _iteration_path(self, iteration: int) -> Path:
-        rank = f"-rank{self.args.process_index}" if self.args.world_size > 1 else ""
-        return self.trajectories_dir / f"iteration-{iteration:04d}{rank}"
+        return storage.iteration_path(self.trajectories_dir, iteration, self.args.process_index, self.args.world_size)
 
     def _seeds(self, iteration: int, count: int, base: int) -> list[int]:
         """This process's share of an iteration's episode seeds (:func:`schedule.process_seeds`)."""
@@ -295,13 +257,11 @@ class RICOLTrainer(Trainer):
                  max_episode_steps: int | None) -> Rollout:
         if not seeds:
             return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
-        return run_rollouts(
-            ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
-            seeds=seeds, history_window=self.args.history_window, greedy=greedy,
-            max_episode_steps=max_episode_steps, episode_id_prefix=prefix,
-            env_kwargs=self.args.env_kwargs, progress=not self.args.disable_tqdm,
-            max_env_failures=self.args.max_env_failures, stop_on_repeat=greedy,
-        )
+        return run_rollouts(ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
+                            seeds=seeds, history_window=self.args.history_window, greedy=greedy,
+                            max_episode_steps=max_episode_steps, episode_id_prefix=prefix, env_kwargs=self.args.env_kwargs,
+                            progress=not self.args.disable_tqdm, max_env_failures=self.args.max_env_failures,
+                            stop_on_repeat=greedy)
 
     def _build_iteration(self, iteration: int) -> Iteration:
         """Collect this process's rows of iteration ``iteration`` (its rollouts, or its share of
@@ -309,9 +269,7 @@ class RICOLTrainer(Trainer):
         args = self.args
         started = time.perf_counter()
         if self.trajectory_dataset is not None:   # offline: the given trajectories, this rank's share
-            data = self.trajectory_dataset
-            if args.world_size > 1:
-                data = data.shard(args.world_size, args.process_index, contiguous=True)
+            data = schedule.process_share(self.trajectory_dataset, args.world_size, args.process_index)
             acted, counts = False, {"env_failures": 0, "nonfinite_fallbacks": 0}
         else:
             rollout = self._rollout(self.env, self._training_seeds(iteration), greedy=False,
@@ -335,50 +293,10 @@ class RICOLTrainer(Trainer):
             self.score_memo.save(self._score_memo_path(), durable=self.args.durable_saves)
 
     def _score_memo_path(self) -> Path:
-        return Path(self.args.output_dir) / f"score_memo-rank{self.args.process_index}.bin"
-
-    def _memo_counts(self) -> tuple[int, int]:
-        return (self.score_memo.hits, self.score_memo.misses) if self.score_memo is not None else (0, 0)
-
-    def _memo_metrics(self, before: tuple[int, int]) -> dict[str, float]:
-        """``score_memo/hits``, ``/misses`` and ``/hit_rate`` of the lookups since ``before``
-        (:meth:`_memo_counts`): how many states were read back instead of scored."""
-        if self.score_memo is None:
-            return {}
-        hits, misses = (now - then for now, then in zip(self._memo_counts(), before))
-        return {"score_memo/hits": float(hits), "score_memo/misses": float(misses),
-                "score_memo/hit_rate": hits / (hits + misses) if hits + misses else 0.0}
-
-    def _check_free_space(self, iteration: int) -> None:
-        """Refuse to start an iteration (before any rollout) when the disk cannot take what it
-        will write: its rows and a checkpoint, estimated as twice the last ones, and at least
-        ``min_free_disk_mb``. Decided together: every process checks its own disk, and all of
-        them stop when one lacks space (none is left waiting in a collective)."""
-        problem = None
-        if self.args.save_trajectories or self.args.save_strategy != "no":
-            checkpoint = last_complete_checkpoint(self.args.output_dir) if self.args.save_strategy != "no" else None
-            problem = storage.free_space_problem(self.args.output_dir, iteration, self._iteration_path(iteration - 1),
-                                                 checkpoint, self.args.min_free_disk_mb)
-        problems = [problem]
-        if self.args.world_size > 1:
-            problems = gather_object([problem])
-        found = [(rank, text) for rank, text in enumerate(problems) if text is not None]
-        if found:
-            rank, text = found[0]
-            where = f" (process {rank})" if self.args.world_size > 1 else ""
-            raise RuntimeError(f"{text}{where}. Nothing of this iteration was started: free space and rerun with "
-                               "resume_from_checkpoint=True")
-
-    def _all_processes(self, flag: bool) -> bool:
-        """Whether ``flag`` holds on every process (one collective; ``flag`` itself when alone)."""
-        if self.args.world_size == 1:
-            return flag
-        agreed = self.accelerator.reduce(torch.tensor(int(flag), device=self.accelerator.device), reduction="sum")
-        return int(agreed) == self.args.world_size
+        return storage.score_memo_path(self.args.output_dir, self.args.process_index)
 
     def _load_iteration(self, iteration: int) -> tuple[datasets.Dataset, dict] | None:
-        """A saved iteration's rows and metrics (and its self-distillation teacher, memory-mapped,
-        into :attr:`_teacher`), or ``None``."""
+        """A saved iteration's rows and metrics (its teacher, memory-mapped, into :attr:`_teacher`), or ``None``."""
         loaded = storage.load_iteration(self._iteration_path(iteration))
         if loaded is None:
             return None
@@ -388,19 +306,15 @@ class RICOLTrainer(Trainer):
     def _iteration_at(self, step: int) -> tuple[int, int]:
         """The iteration that optimizer step ``step`` belongs to and the step it began at, from
         the saved iterations' ``update_steps`` (a resumed run lands mid-iteration)."""
-        def update_steps(iteration: int) -> int | None:
-            path = self._iteration_path(iteration) / "metrics.json"
-            steps = json.loads(path.read_text()).get("update_steps") if path.exists() else None
-            return steps if steps is not None else self.args.updates_per_iteration
-
-        return schedule.iteration_at(step, update_steps)
+        return schedule.iteration_at(step, lambda iteration: storage.saved_update_steps(
+            self._iteration_path(iteration), self.args.updates_per_iteration))
 
     def _start_iteration(self, iteration: int, start_step: int) -> None:
         self._finish_iteration()
         loaded = self._load_iteration(iteration) if self.args.save_trajectories else None
         # resume from saved rows only where every process has its share (one process may have
         # saved an iteration that another lost to the kill): else all collect it again together
-        if not self._all_processes(loaded is not None) and loaded is not None:
+        if int(self._reduce(torch.tensor(int(loaded is not None)))) != self.args.world_size and loaded is not None:
             warnings.warn(f"iteration {iteration}: this process's rows were saved but another process's were not; "
                           "every process collects the iteration again")
             loaded, self._teacher = None, None
@@ -408,43 +322,31 @@ class RICOLTrainer(Trainer):
         if loaded is not None:
             data, record = loaded
         else:
-            self._check_free_space(iteration)
+            storage.check_free_space(self.args, iteration, self._iteration_path(iteration - 1))
             if self.args.agreement_states:   # pi_k, before its rollout
                 agreement = self.expert_agreement()
-            memo_before = self._memo_counts()
+            memo_before = diagnostics.memo_counts(self.score_memo)
             built = self._build_iteration(iteration)
             data, times, counts, self._teacher = built.rows, built.times, built.counts, built.teacher
-            times.update(self._memo_metrics(memo_before))
-        self._buffer = self._rows(data)
+            times.update(diagnostics.memo_metrics(self.score_memo, memo_before))
+        self._buffer = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(self._buffer, data, self.args.loss_type)
         if record is None:
-            steps = schedule.steps_for(len(self._buffer), self.args)
-            if self.args.world_size > 1:   # every rank takes as many steps as the one with most rows
-                steps = int(self.accelerator.reduce(torch.tensor(steps, device=self.accelerator.device), reduction="max"))
-            record = {"iteration": iteration, "update_steps": steps, "rows": len(self._buffer),
-                      **self._metrics(data, counts), **diagnostics.kl_to_base(self.scorer, data, self._reduce_sum),
-                      **times, **agreement}
-            if self._fit_rows:
-                record["fit/kl_target_before"] = diagnostics.fit_kl(self._fit_rows, [r["logp_before"] for r in self._fit_rows])
+            # every rank takes as many steps as the one with most rows
+            steps = int(self._reduce(torch.tensor(schedule.steps_for(len(self._buffer), self.args)), "max"))
+            record = diagnostics.iteration_record(
+                iteration, steps, len(self._buffer), self._metrics(data, counts),
+                diagnostics.kl_to_base(self.scorer, data, self._reduce), times, agreement, self._fit_rows)
             if self.args.save_trajectories:
                 self._save_iteration(iteration, data, record)
                 if self._teacher is not None:   # from now on read from disk, paged in as used
                     self._teacher = storage.load_teacher(self._iteration_path(iteration) / storage.TEACHER_FILE)
-        if not len(data):
-            raise RuntimeError(f"iteration {iteration} produced no training rows (every episode empty or dropped)")
-        if not self._buffer:
-            warnings.warn(f"iteration {iteration}: none of its {len(data)} steps can be trained on (every answer "
-                          "named no action); its optimizer steps are skipped")
+        update.check_training_rows(iteration, len(data), len(self._buffer))
         self._buffer_iteration = iteration
         self._iteration_start = start_step
-        self._iteration_end = start_step + record.get("update_steps", schedule.steps_for(len(self._buffer), self.args))
-        # shuffled passes over all rows, as many as the iteration's steps need (more than
-        # epochs_per_iteration only for a rank with fewer rows, or a fixed updates_per_iteration)
-        self._micro_batches = schedule.plan_micro_batches(
-            len(self._buffer), self.args.per_device_train_batch_size,
-            (self._iteration_end - start_step) * self.args.gradient_accumulation_steps, self.args.seed + iteration)
-        # a resumed run continues mid-iteration where the checkpoint stopped
-        self._cursor = (self.state.global_step - start_step) * self.args.gradient_accumulation_steps
+        self._iteration_end, self._micro_batches, self._cursor = schedule.plan_iteration(
+            self.args, iteration, len(self._buffer), start_step,
+            record.get("update_steps", schedule.steps_for(len(self._buffer), self.args)), self.state.global_step)
         self._iteration_started = time.perf_counter()
         self._eval_seconds = 0.0
         self.log({k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
@@ -458,71 +360,37 @@ class RICOLTrainer(Trainer):
         elapsed = time.perf_counter() - self._iteration_started - self._eval_seconds
         path = self._iteration_path(self._buffer_iteration) / "metrics.json"
         after = {"time/train": elapsed}
-        if self.args.save_trajectories and path.exists():
-            record = json.loads(path.read_text())
-            record.setdefault("time/train", elapsed)
-            if "fit/kl_target_after" not in record:
-                record.update(self._fit_after())
-            storage.rewrite_metrics(path, record, durable=self.args.durable_saves)
-            after = {k: float(record[k]) for k in ("time/train", "fit/kl_target_after") if k in record}
+        if self.args.save_trajectories and path.exists():   # kept with the iteration's metrics
+            after = storage.finish_metrics(path, elapsed, self._fit_after, durable=self.args.durable_saves)
         self._iteration_started = None
         # what is known only after the update reaches the trackers too (the rest was logged at its start)
         self.log(after)
 
-    def _rows(self, data: datasets.Dataset) -> list[dict]:
-        rows = []
-        if not len(data):
-            return rows
-        tokenizer = self.processing_class
-        distill = self.args.loss_type == "self_distill"
-        teacher = data["token_logprobs_icl"] if distill else [None] * len(data)
-        acted = data["token_logprobs_base"] if distill else [None] * len(data)
-        for r, (prompt, actions, index, weights) in enumerate(
-                zip(data["prompt"], data["actions"], data["action_index"], data[WEIGHTS_COLUMN])):
-            if self.args.loss_type == "target":
-                rows.append({"prompt_ids": encode_prompt(tokenizer, prompt),
-                             "action_ids": [self.scorer.completion_ids(a) for a in actions], "weights": weights})
-            elif index >= 0 and weights:
-                row = {"prompt_ids": encode_prompt(tokenizer, prompt),
-                       "completion_ids": self.scorer.completion_ids(actions[index]), "weights": weights}
-                if distill:   # pi'_k(y_i) and pi_k(y_i) of the taken tokens; the vocabulary teacher by row number
-                    row.update(teacher=_finite(teacher[r]), old_logp=_finite(acted[r]), row=r)
-                rows.append(row)
-        return rows
-
     # ---------------------------------------------------------------- diagnostics (values from diagnostics.py)
-    def _reduce_sum(self, totals: torch.Tensor) -> torch.Tensor:
-        """``totals`` summed over processes (itself when alone)."""
+    def _reduce(self, value: torch.Tensor, reduction: str = "sum") -> torch.Tensor:
+        """``value`` reduced over processes (``"sum"`` or ``"max"``, one collective; itself when alone)."""
         if self.args.world_size == 1:
-            return totals
-        return self.accelerator.reduce(totals.to(self.accelerator.device), reduction="sum").cpu()
+            return value
+        return self.accelerator.reduce(value.to(self.accelerator.device), reduction=reduction).cpu()
 
     def _metrics(self, data: datasets.Dataset, counts: dict[str, int]) -> dict[str, float]:
         """:func:`diagnostics.iteration_metrics` of ``data``, summed over processes."""
-        return diagnostics.iteration_metrics(data, counts, self._reduce_sum)
+        return diagnostics.iteration_metrics(data, counts, self._reduce)
 
     def _fit_after(self) -> dict[str, float]:
         """:func:`diagnostics.fit_after` on the rows sampled when the iteration started."""
         return diagnostics.fit_after(self.model, self._fit_rows, self.critic_scorer, self.args.rollout_temperature)
 
     def _agreement_states(self) -> datasets.Dataset | None:
-        """The fixed held-out state set of ``agreement_states`` (:func:`diagnostics.agreement_states`,
+        """The fixed held-out state set of ``agreement_states`` (:func:`diagnostics.held_out_states`,
         built once), or ``None`` when there is none."""
         if self._agreement_data is None:
-            if self.reflector is None or self.eval_env is None:
-                warnings.warn("agreement_states needs a reflector that reports optimal_actions and an environment; skipped")
-                self._agreement_data = datasets.Dataset.from_dict({})
-                return None
-            self._agreement_data = diagnostics.agreement_states(self.args, self.reflector, self.eval_env)
-            if not len(self._agreement_data):
-                warnings.warn("agreement_states: the reflector reports no optimal_actions on the held-out states; skipped")
+            self._agreement_data = diagnostics.held_out_states(self.args, self.reflector, self.eval_env)
         return self._agreement_data if len(self._agreement_data) else None
 
     def expert_agreement(self) -> dict[str, float]:
-        """The current policy on the held-out state set of ``agreement_states``
-        (:func:`diagnostics.agreement`): ``agreement/p_optimal`` (mean pi(optimal set)) and
-        ``agreement/argmax`` (fraction of states whose greedy action is optimal). Empty when
-        there is no such set."""
+        """:func:`diagnostics.agreement` of the current policy on the held-out states of
+        ``agreement_states`` (``agreement/p_optimal``, ``/argmax``, ``/states``); empty without them."""
         states = self._agreement_states()
         return diagnostics.agreement(self.scorer, states) if states is not None else {}
 
@@ -541,27 +409,20 @@ class RICOLTrainer(Trainer):
         return super().training_step(model, inputs, num_items_in_batch)
 
     def _chunked_update(self) -> bool:
-        """Whether this step's micro-batch is trained in chunks (:func:`target_loss_backward`):
-        the target loss without a KL term, in one plain process (no DDP or DeepSpeed, whose
-        gradient hooks expect one backward per forward; no fp16 loss scaler), ``update_chunk_size``
-        below the micro-batch."""
-        args = self.args
-        return (args.loss_type == "target" and args.kl_coef == 0 and bool(self._buffer)
-                and 0 < args.update_chunk_size < args.per_device_train_batch_size
-                and self.accelerator.distributed_type == DistributedType.NO and self.accelerator.scaler is None)
+        """Whether this step's micro-batch, of an iteration with trainable rows, is trained in
+        chunks (:func:`update.trains_in_chunks`)."""
+        plain = self.accelerator.distributed_type == DistributedType.NO and self.accelerator.scaler is None
+        return bool(self._buffer) and update.trains_in_chunks(self.args, plain)
 
     def _chunked_training_step(self, model) -> torch.Tensor:
-        """One micro-batch of the target loss in chunks of states: the gradient lands in the
-        parameters' ``.grad`` as :meth:`Trainer.training_step`'s backward would put it (divided by
-        the gradient accumulation steps); a non-finite loss adds none (the micro-batch is skipped,
-        and counted, as in :meth:`compute_loss`). Returns the step's loss as the Trainer does."""
+        """One micro-batch of the target loss in chunks (:func:`update.chunked_target_backward`), its
+        gradient divided by the accumulation steps as :meth:`Trainer.training_step`'s; a non-finite
+        loss adds none and is skipped, as in :meth:`compute_loss`. Returns the loss as the Trainer does."""
         model.train()
         rows = self._next_rows()
         scale = 1.0 / self.current_gradient_accumulation_steps
         with self.compute_loss_context_manager():
-            loss = target_loss_backward(model, [r["prompt_ids"] for r in rows], [r["action_ids"] for r in rows],
-                                        [r["weights"] for r in rows], self.args.rollout_temperature,
-                                        chunk_size=self.args.update_chunk_size, scale=scale)
+            loss = update.chunked_target_backward(model, rows, self.args, scale)
         self._record("weighted_nll", loss)   # as recorded in one pass, before a non-finite one is skipped
         if not torch.isfinite(loss):
             self._skip_micro_batch()
@@ -592,9 +453,8 @@ class RICOLTrainer(Trainer):
         return (loss, None) if return_outputs else loss
 
     def micro_batch_loss(self, model, rows: list[dict], vocabulary_teacher: list[torch.Tensor] | None = None) -> torch.Tensor:
-        """The update's loss on ``rows`` (:func:`update.micro_batch_loss`: per ``loss_type``, plus
-        ``kl_coef`` times the KL to the adapter-disabled model), its parts recorded for the log.
-        ``vocabulary_teacher`` defaults to the self-distillation teacher of the current iteration."""
+        """The update's loss on ``rows`` (:func:`update.micro_batch_loss`), its parts recorded for the
+        log; ``vocabulary_teacher`` defaults to the self-distillation teacher of the current iteration."""
         loss, parts = update.micro_batch_loss(model, rows, self.args,
                                               self._teacher if vocabulary_teacher is None else vocabulary_teacher)
         for name, value in parts.items():
@@ -605,56 +465,34 @@ class RICOLTrainer(Trainer):
         self._step_metrics.setdefault(name, []).append(float(value))
 
     def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
-        if "loss" in logs:
-            for name, values in self._step_metrics.items():
-                if values:
-                    logs[name] = sum(values) / len(values)
+        if "loss" in logs:   # a training log: the loss parts since the last one, and the skips
+            logs.update(diagnostics.step_log(self._step_metrics, self.skipped_nonfinite_steps,
+                                             self.skipped_nonfinite_updates))
             self._step_metrics = {}
-            if self.skipped_nonfinite_steps:
-                logs["skipped_nonfinite_steps"] = self.skipped_nonfinite_steps
-            if self.skipped_nonfinite_updates:
-                logs["skipped_nonfinite_updates"] = self.skipped_nonfinite_updates
         super().log(logs, start_time)
 
     def train(self, resume_from_checkpoint: str | bool | None = None, trial=None, ignore_keys_for_eval=None, **kwargs):
         """Run the RICOL iterations (see the module docstring); resumable from a checkpoint.
 
         ``resume_from_checkpoint=True`` (or ``"true"``/``"last"``) takes the last *complete*
-        checkpoint of ``output_dir`` (:func:`last_complete_checkpoint`), or starts from step 0
-        keeping the saved trajectories when there is none yet: rerunning the same command after a
-        crash continues it. A path must be a complete checkpoint.
-
-        A fresh run (no ``resume_from_checkpoint``) in an ``output_dir`` that already holds an
-        earlier run's trajectories moves them aside to ``trajectories-previous-<time>`` (with a
-        warning) instead of reusing or deleting them.
-
-        A checkpoint save that meets a full or read-only disk stops the run with a ``RuntimeError``
-        naming the last complete checkpoint, the half-written one removed."""
+        checkpoint, or starts from step 0 keeping the saved trajectories when there is none yet, so
+        rerunning the same command after a crash continues it; a path must be a complete checkpoint
+        (:func:`storage.resolve_resume`). A fresh run moves an earlier run's trajectories aside to
+        ``trajectories-previous-<time>`` (:func:`storage.move_aside`). A checkpoint save that meets
+        a full or read-only disk raises the ``RuntimeError`` of :func:`storage.checkpoint_failure`."""
         saved = self.trajectories_dir.exists() and any(self.trajectories_dir.iterdir())
-        if isinstance(resume_from_checkpoint, str) and resume_from_checkpoint.lower() in ("true", "last"):
-            resume_from_checkpoint = True   # from the command line / YAML
-        resuming = bool(resume_from_checkpoint)
-        if resume_from_checkpoint is True:
-            found = last_complete_checkpoint(self.args.output_dir)
-            if found is None:
-                # a kill before the first checkpoint: start at step 0, reusing any saved iteration
-                warnings.warn(f"no complete checkpoint in {self.args.output_dir}; starting from step 0"
-                              + (" with the saved trajectories" if saved else ""))
-            resume_from_checkpoint = str(found) if found is not None else None
-        elif resuming and not storage.complete_checkpoint(Path(resume_from_checkpoint)):
-            raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
-                             "(no readable trainer_state.json); pass True to take the last complete one")
+        resuming, resume_from_checkpoint = storage.resolve_resume(resume_from_checkpoint, self.args.output_dir, saved)
         if not resuming and saved:
             if self.is_world_process_zero():
-                aside = self.trajectories_dir.with_name(f"trajectories-previous-{time.strftime('%Y%m%d-%H%M%S')}")
-                warnings.warn(f"{self.trajectories_dir} holds an earlier run's iterations; moved to {aside.name}")
-                os.replace(self.trajectories_dir, aside)
+                storage.move_aside(self.trajectories_dir)
             self.accelerator.wait_for_everyone()
         try:
             output = super().train(resume_from_checkpoint=resume_from_checkpoint, trial=trial,
                                    ignore_keys_for_eval=ignore_keys_for_eval, **kwargs)
         except Exception as error:  # noqa: BLE001 -- re-raised unless a checkpoint met a full or read-only disk
-            failure = self._checkpoint_failure(error)
+            failure = (storage.checkpoint_failure(error, self.args.output_dir, self.state.global_step,
+                                                  self.is_world_process_zero())
+                       if self._checkpoint_seal.writing(self.control) else None)
             if failure is None:
                 raise
             raise failure from error
@@ -666,20 +504,14 @@ class RICOLTrainer(Trainer):
     def evaluate(self, eval_dataset=None, ignore_keys=None, metric_key_prefix: str = "eval") -> dict[str, float]:
         """Play ``eval_episodes`` greedy episodes on ``eval_env``; log and return their metrics
         (success rate, mean return and length, invalid-action rate) prefixed ``eval_``."""
-        if self.eval_env is None:
-            raise ValueError("evaluate() needs eval_env= or env= (offline training has no environment to play)")
-        if self.args.eval_episodes < 1:
-            raise ValueError("eval_episodes is 0: nothing to evaluate")
+        inputs.check_evaluation(self.eval_env, self.args.eval_episodes)
         started = time.perf_counter()
         seeds = self._seeds(0, self.args.eval_episodes, self.args.eval_seed)
         rollout = self._rollout(self.eval_env, seeds, greedy=True, prefix=f"eval-r{self.args.process_index}-",
                                 seed=self.args.seed, max_episode_steps=self.args.eval_max_episode_steps)
         stats = self._metrics(rollout.rows, {"env_failures": len(rollout.dropped), "nonfinite_fallbacks": rollout.fallbacks})
-        keep = ("episodes", "env_steps", "success_rate", "mean_return", "mean_length", "invalid_action_rate")
-        metrics = {f"{metric_key_prefix}_{k}": stats[k] for k in keep}
-        if self.args.agreement_states:
-            for name, value in self.expert_agreement().items():
-                metrics[f"{metric_key_prefix}_{name.replace('/', '_')}"] = value
+        agreement = self.expert_agreement() if self.args.agreement_states else {}
+        metrics = diagnostics.evaluation_metrics(stats, agreement, metric_key_prefix)
         metrics[f"{metric_key_prefix}_runtime"] = time.perf_counter() - started
         self._eval_seconds += metrics[f"{metric_key_prefix}_runtime"]
         # kept apart from state.log_history, which train() starts afresh
@@ -694,14 +526,10 @@ class RICOLTrainer(Trainer):
         return storage.iteration_records(self.trajectories_dir)
 
     def iteration_end_steps(self, records: list[dict] | None = None) -> list[int]:
-        """The global step at which each saved iteration's update ended (cumulative
-        ``update_steps`` of :meth:`iteration_records`): an evaluation logged at step s came after
-        ``sum(end <= s for end in ends)`` iterations."""
-        ends, total = [], 0
-        for record in self.iteration_records() if records is None else records:
-            total += record.get("update_steps", self.args.updates_per_iteration or 0)
-            ends.append(total)
-        return ends
+        """The global step at which each saved iteration's update ended
+        (:func:`schedule.iteration_end_steps` of :meth:`iteration_records`)."""
+        return schedule.iteration_end_steps(self.iteration_records() if records is None else records,
+                                            self.args.updates_per_iteration)
 
     def plot_learning_curve(self, path: str | os.PathLike | None = None) -> Path | None:
         """Success rate of the training rollouts (and of evaluations) against environment steps,
@@ -715,42 +543,27 @@ class RICOLTrainer(Trainer):
 
     def create_model_card(self, model_name: str | None = None, dataset_name: str | None = None,
                           tags: str | list[str] | None = None, **kwargs) -> None:
-        """Write ``output_dir/README.md``: tags ``trl`` and ``ricol``, the base model, the
-        environment, the training figures, the latest held-out evaluations (greedy success with its
-        95 % interval), the learning curve (``learning_curve.png`` when it has been plotted) and
-        the paper's citation (:func:`reporting.model_card`)."""
-        if not self.is_world_process_zero():
-            return
-        peft = hasattr(self.model, "peft_config")
-        tags = [tags] if isinstance(tags, str) else list(tags or [])
-        tags = sorted(set(self._tag_names + tags + (["lora", "peft"] if peft else [])))
-        card = reporting.model_card(
-            name=model_name or Path(self.args.output_dir).name, library="peft" if peft else "transformers",
-            base_model=self.model_id, tags=tags, env_name=reporting.env_name(self.env), records=self.iteration_records(),
-            num_iterations=self.args.num_iterations, episodes_per_iteration=self.args.episodes_per_iteration,
-            estimator=self.args.advantage_estimator, loss_type=self.args.loss_type, alpha=self.args.alpha,
-            beta=self.args.beta, reflector=type(self.reflector).__name__ if self.reflector is not None else "none",
-            evaluations=reporting.evaluation_lines(self.state.log_history), eval_seed=self.args.eval_seed,
-            learning_curve=(Path(self.args.output_dir) / "learning_curve.png").exists())
-        os.makedirs(self.args.output_dir, exist_ok=True)
-        Path(self.args.output_dir, "README.md").write_text(card)
+        """Write ``output_dir/README.md`` on the main process (:func:`reporting.write_model_card`: tags,
+        base model, environment, training figures, held-out evaluations, learning curve, citation)."""
+        if self.is_world_process_zero():
+            reporting.write_model_card(self.args, name=model_name, tags=tags, own_tags=self._tag_names,
+                                       peft=hasattr(self.model, "peft_config"), base_model=self.model_id, env=self.env,
+                                       reflector=self.reflector, records=self.iteration_records(),
+                                       log_history=self.state.log_history)
 
     def push_to_hub(self, commit_message: str | None = "End of training", blocking: bool = True,
                     token: str | None = None, revision: str | None = None, private: bool | None = None, **kwargs):
         """``Trainer.push_to_hub`` (adapter, tokenizer, model card), leaving out the trajectories and
         the reflection cache unless ``hub_push_trajectories`` (a run's rows can be far larger than
         its adapter; push them as a dataset with ``load_trajectories``/``push_to_hub`` instead).
-
-        With ``args.push_to_hub``, :meth:`save_model` pushes (this method) too: a call from inside a
-        push is a no-op (the push under way uploads), and ``save_model()`` pushes once."""
+        With ``args.push_to_hub``, :meth:`save_model` calls this method too: a call from inside a
+        push is a no-op (the push under way uploads), so ``save_model()`` pushes once."""
         if self._pushing:   # save_model() below, with args.push_to_hub: the push under way uploads
             return None
         if self.args.hub_push_trajectories:
             return super().push_to_hub(commit_message, blocking, token, revision, private, **kwargs)
         # Trainer.push_to_hub uploads output_dir with a fixed ignore list and takes no argument to
-        # extend it: its steps, with huggingface_hub's upload_folder and RICOL's list
-        from huggingface_hub import upload_folder
-
+        # extend it: its steps, with RICOL's list (reporting.upload_run)
         self.callback_handler.on_push_begin(self.args, self.state, self.control)
         token = token if token is not None else self.args.hub_token
         if self.hub_model_id is None:
@@ -764,39 +577,15 @@ class RICOLTrainer(Trainer):
             return None
         model_name = kwargs.pop("model_name", None) or self.hub_model_id.split("/")[-1]
         self.create_model_card(model_name=model_name, **kwargs)
-        pending = getattr(self, "push_in_progress", None)   # a checkpoint's push (args.push_to_hub)
-        if pending is not None and not pending.is_done():
-            pending.wait_until_done()
-        return upload_folder(repo_id=self.hub_model_id, folder_path=self.args.output_dir, commit_message=commit_message,
-                             token=token, run_as_future=not blocking, revision=revision or self.args.hub_revision,
-                             ignore_patterns=["_*", "checkpoint-*", "trajectories*", "reflections-*.jsonl"])
-
-    def _checkpoint_failure(self, error: BaseException) -> RuntimeError | None:
-        """The clear error of a checkpoint save that met a full or read-only disk
-        (:func:`storage.disk_failure`), once the half-written checkpoint is removed; ``None`` for
-        any other error, or one raised while no checkpoint was being written."""
-        if not self._checkpoint_seal.writing(self.control):
-            return None
-        folder = Path(self.args.output_dir) / f"checkpoint-{self.state.global_step}"
-        problem = storage.disk_failure(error, folder)
-        if problem is None:
-            return None
-        if self.is_world_process_zero() and folder.exists() and not storage.complete_checkpoint(folder):
-            shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
-        last = last_complete_checkpoint(self.args.output_dir)
-        return RuntimeError(
-            f"could not write {folder.name} ({problem}); "
-            f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
-            "free space (or fix the folder) and rerun with resume_from_checkpoint=True")
+        return reporting.upload_run(self.args.output_dir, self.hub_model_id, commit_message=commit_message, token=token,
+                                    blocking=blocking, revision=revision or self.args.hub_revision,
+                                    pending=getattr(self, "push_in_progress", None))   # a checkpoint's push
 
     def _seal_checkpoint(self, folder: Path) -> None:
-        """Make the checkpoint just written durable and complete (called on every process, from
-        :class:`_CheckpointSeal`'s ``on_save``): every process syncs its own RNG file, then the main
-        one seals the folder (:func:`storage.seal_checkpoint`)."""
+        """Make the checkpoint just written durable and complete (on every process, from :class:`_CheckpointSeal`):
+        each syncs its own RNG file, then the main one seals the folder (:func:`storage.seal_checkpoint`)."""
         if self.args.durable_saves and not self.args.should_save:
-            own = folder / f"rng_state_{self.args.process_index}.pth"
-            if own.is_file():
-                fsync_file(own)
+            storage.sync_rng_state(folder, self.args.process_index)
         self.accelerator.wait_for_everyone()   # every process's files are in the folder
         if self.args.should_save:
             if not folder.is_dir():   # saved elsewhere (a hyperparameter search's run folder)

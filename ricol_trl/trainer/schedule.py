@@ -1,9 +1,11 @@
-"""How a RICOL run lays out its work: the reset seeds each iteration plays on each process, the
-optimizer steps an iteration takes, the rows of each micro-batch, and the iteration a global step
-belongs to (which is what lets a resumed run land mid-iteration).
+"""How a RICOL run lays out its work: the reset seeds each iteration plays on each process (or its
+share of an offline dataset), the optimizer steps an iteration takes, the rows of each
+micro-batch, and the iteration a global step belongs to (which is what lets a resumed run land
+mid-iteration) or at which one ended.
 
 Pure functions of the configuration and counts; :class:`~ricol_trl.trainer.RICOLTrainer` calls
-them. ``PacingDataset`` is what the ``transformers.Trainer`` iterates: micro-batch numbers only.
+them. ``PacingDataset`` is what the ``transformers.Trainer`` iterates: micro-batch numbers only
+(:func:`pacing_datasets`).
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["PacingDataset", "collate_pacing", "env_specs", "steps_for", "max_steps_bound", "process_seeds",
-           "training_seeds", "plan_micro_batches", "iteration_at"]
+__all__ = ["PacingDataset", "collate_pacing", "pacing_datasets", "process_share", "env_specs", "steps_for",
+           "max_steps_bound", "process_seeds", "training_seeds", "plan_micro_batches", "plan_iteration", "iteration_at",
+           "iteration_end_steps"]
 
 
 class PacingDataset(torch.utils.data.Dataset):
@@ -33,6 +36,19 @@ class PacingDataset(torch.utils.data.Dataset):
 def collate_pacing(features: list[dict[str, int]]) -> dict[str, torch.Tensor]:
     """The collator of :class:`PacingDataset`."""
     return {"micro_batch": torch.tensor([f["micro_batch"] for f in features])}
+
+
+def pacing_datasets(args) -> tuple[PacingDataset, PacingDataset | None]:
+    """The Trainer's train and eval datasets: a micro-batch number for every micro-batch of
+    ``args.max_steps`` optimizer steps on every process, and one item when the Trainer evaluates
+    (``eval_strategy`` not ``"no"``; else ``None``)."""
+    per_step = args.per_device_train_batch_size * args.gradient_accumulation_steps * args.world_size
+    return PacingDataset(args.max_steps * per_step), (PacingDataset(1) if args.eval_strategy != "no" else None)
+
+
+def process_share(data, world_size: int, rank: int):
+    """Process ``rank``'s contiguous share of an offline trajectory dataset (all of it when alone)."""
+    return data.shard(world_size, rank, contiguous=True) if world_size > 1 else data
 
 
 def env_specs(env: Any) -> list:
@@ -109,6 +125,19 @@ def plan_micro_batches(rows: int, batch_size: int, needed: int, seed: int) -> li
     return batches
 
 
+def plan_iteration(args, iteration: int, rows: int, start_step: int, update_steps: int, global_step: int
+                   ) -> tuple[int, list[list[int]], int]:
+    """``(end step, micro-batches, cursor)`` of iteration ``iteration``, begun at ``start_step``
+    with ``rows`` trainable rows and ``update_steps`` optimizer steps: the micro-batches are
+    shuffled passes over all rows, as many as its steps need (more than ``epochs_per_iteration``
+    only for a rank with fewer rows, or a fixed ``updates_per_iteration``; :func:`plan_micro_batches`,
+    seeded ``args.seed + iteration``), and the cursor the index of the next one at ``global_step``
+    (a resumed run continues mid-iteration where the checkpoint stopped)."""
+    micro_batches = plan_micro_batches(rows, args.per_device_train_batch_size,
+                                       update_steps * args.gradient_accumulation_steps, args.seed + iteration)
+    return start_step + update_steps, micro_batches, (global_step - start_step) * args.gradient_accumulation_steps
+
+
 def iteration_at(step: int, update_steps: Callable[[int], int | None]) -> tuple[int, int]:
     """The iteration that optimizer step ``step`` belongs to and the step it began at, given each
     iteration's ``update_steps(k)`` (``None`` for one not yet built)."""
@@ -118,3 +147,14 @@ def iteration_at(step: int, update_steps: Callable[[int], int | None]) -> tuple[
         if steps is None or step < start + steps:
             return iteration, start
         iteration, start = iteration + 1, start + steps
+
+
+def iteration_end_steps(records: list[dict], default_steps: int | None) -> list[int]:
+    """The global step at which each iteration's update ended: the cumulative ``update_steps`` of
+    its saved ``records`` (``default_steps``, or 0, for a record without them). An evaluation
+    logged at step s came after ``sum(end <= s for end in ends)`` iterations."""
+    ends, total = [], 0
+    for record in records:
+        total += record.get("update_steps", default_steps or 0)
+        ends.append(total)
+    return ends

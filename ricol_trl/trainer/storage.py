@@ -6,11 +6,16 @@
   writes it under a temporary name and renames it, so a kill leaves the whole iteration or
   nothing; with ``durable=True`` fsynced around the rename (:mod:`ricol_trl.durability`), so a
   power loss does too.
+  :func:`finish_metrics` adds what is known once the iteration's update is done.
+* The **score memo** of each process, ``output_dir/score_memo-rankR.bin``
+  (:func:`score_memo_path`), saved after each iteration and read back by a resumed run, and its
+  **reflection cache**, ``output_dir/reflections-rankR.jsonl`` (:func:`reflections_path`).
 * A **checkpoint** is the Trainer's ``checkpoint-N`` folder, sealed by RICOL's
   :data:`CHECKPOINT_MANIFEST` (every file and its size, written last);
-  :func:`last_complete_checkpoint` is the one a resume takes.
-* The **disk checks**: :func:`check_writable` before any work, :func:`free_space_problem` before
-  each iteration, :func:`disk_failure` to tell a full or read-only disk from other errors.
+  :func:`last_complete_checkpoint` is the one a resume takes (:func:`resolve_resume`).
+* The **disk checks**: :func:`check_writable` before any work, :func:`check_free_space` before
+  each iteration, :func:`disk_failure` to tell a full or read-only disk from other errors
+  (:func:`checkpoint_failure`: the error a failed checkpoint save becomes).
 """
 
 from __future__ import annotations
@@ -19,28 +24,43 @@ import errno
 import json
 import os
 import shutil
+import time
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import datasets
 import torch
+from accelerate.utils import gather_object
 
-from ..durability import durable_replace, fsync_dir, fsync_tree, write_text_durably
+from ..durability import durable_replace, fsync_dir, fsync_file, fsync_tree, write_text_durably
+from ..scoring import ScoreMemo
 
 __all__ = [
-    "TEACHER_FILE", "TRAINER_STATE", "CHECKPOINT_MANIFEST", "save_iteration", "load_iteration",
-    "rewrite_metrics", "complete_checkpoint", "seal_checkpoint", "last_complete_checkpoint", "check_writable",
-    "free_disk_bytes", "folder_bytes", "free_space_problem", "disk_failure", "iteration_records",
+    "TEACHER_FILE", "TRAINER_STATE", "CHECKPOINT_MANIFEST", "HUB_IGNORE_PATTERNS", "iteration_path", "save_iteration",
+    "load_iteration", "rewrite_metrics", "saved_update_steps", "finish_metrics", "move_aside", "score_memo_path",
+    "load_score_memo", "reflections_path", "complete_checkpoint", "sync_rng_state", "seal_checkpoint",
+    "last_complete_checkpoint", "resolve_resume", "check_writable", "free_disk_bytes", "folder_bytes",
+    "free_space_problem", "check_free_space", "disk_failure", "checkpoint_failure", "iteration_records",
 ]
 
 TEACHER_FILE = "teacher_logprobs.pt"   # an iteration's self-distillation teacher, beside its rows
 TRAINER_STATE = "trainer_state.json"   # the Trainer writes it last into a checkpoint
 CHECKPOINT_MANIFEST = "checkpoint_manifest.json"   # RICOL's, after the Trainer's files
+#: what a push of ``output_dir`` leaves out: checkpoints, trajectories and reflection caches
+HUB_IGNORE_PATTERNS = ["_*", "checkpoint-*", "trajectories*", "reflections-*.jsonl"]
 
 _DISK_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG}
 
 
 # ------------------------------------------------------------------------------- iteration folders
+def iteration_path(trajectories_dir: Path, iteration: int, process_index: int, world_size: int) -> Path:
+    """The folder of iteration ``iteration`` (of process ``process_index``'s share when there are
+    several processes)."""
+    rank = f"-rank{process_index}" if world_size > 1 else ""
+    return trajectories_dir / f"iteration-{iteration:04d}{rank}"
+
+
 def _save_teacher(teacher: list[torch.Tensor], path: Path) -> None:
     """One iteration's vocabulary teacher (one ``[n_tokens, vocab]`` tensor per row) as a single
     ``[sum n_tokens, vocab]`` tensor and the row lengths."""
@@ -102,6 +122,59 @@ def rewrite_metrics(path: Path, record: dict, durable: bool) -> None:
     write_text_durably(path, json.dumps(record, indent=2), durable)
 
 
+def saved_update_steps(folder: Path, default: int | None) -> int | None:
+    """The ``update_steps`` of the iteration saved in ``folder``; ``default`` when it records none
+    or was not saved (no ``metrics.json``)."""
+    path = folder / "metrics.json"
+    steps = json.loads(path.read_text()).get("update_steps") if path.exists() else None
+    return steps if steps is not None else default
+
+
+def finish_metrics(path: Path, elapsed: float, fit_after: Callable[[], dict[str, float]], durable: bool
+                   ) -> dict[str, float]:
+    """Add what is known once an iteration's update is done to its saved ``metrics.json``
+    (rewritten with :func:`rewrite_metrics`): ``time/train`` (``elapsed``) and the metrics of
+    ``fit_after()`` (called only when the record has no ``fit/kl_target_after``); a value already
+    recorded (by the run before a resume) is kept. Returns the record's ``time/train`` and
+    ``fit/kl_target_after``."""
+    record = json.loads(path.read_text())
+    record.setdefault("time/train", elapsed)
+    if "fit/kl_target_after" not in record:
+        record.update(fit_after())
+    rewrite_metrics(path, record, durable=durable)
+    return {k: float(record[k]) for k in ("time/train", "fit/kl_target_after") if k in record}
+
+
+def move_aside(folder: Path) -> Path:
+    """Rename ``folder`` (an earlier run's trajectories) to ``<name>-previous-<time>`` beside it,
+    with a warning, and return the new path."""
+    aside = folder.with_name(f"{folder.name}-previous-{time.strftime('%Y%m%d-%H%M%S')}")
+    warnings.warn(f"{folder} holds an earlier run's iterations; moved to {aside.name}")
+    os.replace(folder, aside)
+    return aside
+
+
+# -------------------------------------------------------------------- score memo, reflection cache
+def score_memo_path(output_dir: str | os.PathLike, process_index: int) -> Path:
+    """The file of process ``process_index``'s score memo."""
+    return Path(output_dir) / f"score_memo-rank{process_index}.bin"
+
+
+def reflections_path(output_dir: str | os.PathLike, process_index: int) -> Path:
+    """The file of process ``process_index``'s reflection cache."""
+    return Path(output_dir) / f"reflections-rank{process_index}.jsonl"
+
+
+def load_score_memo(path: Path, size: int) -> ScoreMemo | None:
+    """A :class:`ScoreMemo` of ``size`` entries holding what ``path`` saved (when it exists), or
+    ``None`` for ``size=0`` (no memo)."""
+    if not size:
+        return None
+    memo = ScoreMemo(size)
+    memo.load(path)
+    return memo
+
+
 # ------------------------------------------------------------------------------------ checkpoints
 def complete_checkpoint(folder: Path, manifest_required: bool = False) -> bool:
     """A checkpoint is complete when its ``trainer_state.json`` (the Trainer writes it last)
@@ -123,6 +196,14 @@ def complete_checkpoint(folder: Path, manifest_required: bool = False) -> bool:
         return all((folder / name).stat().st_size == size for name, size in files.items())
     except OSError:
         return False
+
+
+def sync_rng_state(folder: Path, process_index: int) -> None:
+    """Sync process ``process_index``'s RNG file of the checkpoint ``folder`` (each process writes
+    its own; the main process syncs the rest when it seals the folder), when it is there."""
+    own = folder / f"rng_state_{process_index}.pth"
+    if own.is_file():
+        fsync_file(own)
 
 
 def seal_checkpoint(folder: Path, durable: bool) -> None:
@@ -157,6 +238,29 @@ def last_complete_checkpoint(output_dir: str | os.PathLike) -> Path | None:
             return path
         warnings.warn(f"{path.name} is incomplete (its save was interrupted); passed over")
     return None
+
+
+def resolve_resume(resume_from_checkpoint: str | bool | None, output_dir: str | os.PathLike, saved: bool
+                   ) -> tuple[bool, str | os.PathLike | None]:
+    """``(resuming, checkpoint)`` of ``Trainer.train``'s ``resume_from_checkpoint``: ``True`` (or
+    ``"true"``/``"last"``, from the command line or YAML) takes the last complete checkpoint of
+    ``output_dir`` (:func:`last_complete_checkpoint`), or ``None`` with a warning when there is none
+    yet (the run starts from step 0, keeping the trajectories when ``saved``); a path is kept, and
+    must be a complete checkpoint (else ``ValueError``)."""
+    if isinstance(resume_from_checkpoint, str) and resume_from_checkpoint.lower() in ("true", "last"):
+        resume_from_checkpoint = True
+    resuming = bool(resume_from_checkpoint)
+    if resume_from_checkpoint is True:
+        found = last_complete_checkpoint(output_dir)
+        if found is None:
+            # a kill before the first checkpoint: start at step 0, reusing any saved iteration
+            warnings.warn(f"no complete checkpoint in {output_dir}; starting from step 0"
+                          + (" with the saved trajectories" if saved else ""))
+        resume_from_checkpoint = str(found) if found is not None else None
+    elif resuming and not complete_checkpoint(Path(resume_from_checkpoint)):
+        raise ValueError(f"resume_from_checkpoint={str(resume_from_checkpoint)!r} is not a complete checkpoint "
+                         "(no readable trainer_state.json); pass True to take the last complete one")
+    return resuming, resume_from_checkpoint
 
 
 # ------------------------------------------------------------------------------------------- disk
@@ -204,6 +308,28 @@ def free_space_problem(output_dir: str, iteration: int, previous: Path | None, c
             f"{needed / 2**20:.1f} MiB (its trajectories and checkpoints; min_free_disk_mb={min_free_disk_mb})")
 
 
+def check_free_space(args, iteration: int, previous: Path) -> None:
+    """Refuse to start iteration ``iteration`` (before any rollout) when the disk cannot take what
+    it will write (:func:`free_space_problem`: its rows and a checkpoint, estimated from the
+    ``previous`` iteration folder and the last complete checkpoint, and at least
+    ``args.min_free_disk_mb``), with a ``RuntimeError``. Decided together: every process checks
+    its own disk (nothing to check when the run saves neither trajectories nor checkpoints), and
+    all of them stop when one lacks space (none is left waiting in a collective)."""
+    problem = None
+    if args.save_trajectories or args.save_strategy != "no":
+        checkpoint = last_complete_checkpoint(args.output_dir) if args.save_strategy != "no" else None
+        problem = free_space_problem(args.output_dir, iteration, previous, checkpoint, args.min_free_disk_mb)
+    problems = [problem]
+    if args.world_size > 1:
+        problems = gather_object([problem])
+    found = [(rank, text) for rank, text in enumerate(problems) if text is not None]
+    if found:
+        rank, text = found[0]
+        where = f" (process {rank})" if args.world_size > 1 else ""
+        raise RuntimeError(f"{text}{where}. Nothing of this iteration was started: free space and rerun with "
+                           "resume_from_checkpoint=True")
+
+
 def disk_failure(error: BaseException, folder: Path) -> str | None:
     """What went wrong when ``error`` is a failed write to ``folder`` (full disk, read-only
     folder, no permission), or ``None`` for any other error. torch's checkpoint writer reports a
@@ -223,6 +349,24 @@ def disk_failure(error: BaseException, folder: Path) -> str | None:
             return "No space left on device"
         return f"torch could not write the file ({str(error).strip()[:120]})"
     return None
+
+
+def checkpoint_failure(error: BaseException, output_dir: str | os.PathLike, global_step: int,
+                       main_process: bool) -> RuntimeError | None:
+    """The clear error of a save of ``checkpoint-<global_step>`` that met a full or read-only disk
+    (:func:`disk_failure`), naming the last complete checkpoint, once the half-written checkpoint
+    is removed (by the ``main_process``); ``None`` for any other error."""
+    folder = Path(output_dir) / f"checkpoint-{global_step}"
+    problem = disk_failure(error, folder)
+    if problem is None:
+        return None
+    if main_process and folder.exists() and not complete_checkpoint(folder):
+        shutil.rmtree(folder, ignore_errors=True)   # half a checkpoint is of no use; free it
+    last = last_complete_checkpoint(output_dir)
+    return RuntimeError(
+        f"could not write {folder.name} ({problem}); "
+        f"the last complete checkpoint is {last.name if last else 'none'} and the saved trajectories are intact: "
+        "free space (or fix the folder) and rerun with resume_from_checkpoint=True")
 
 
 def iteration_records(trajectories_dir: Path) -> list[dict]:

@@ -6,11 +6,17 @@ equations of :mod:`ricol_trl.losses`:
 * ``"self_distill"``: the divergence from the feedback-conditioned teacher pi'_k at those tokens;
 
 plus ``kl_coef`` times the KL to the adapter-disabled model. Returns the loss and its parts as
-values; the trainer logs the parts.
+values; the trainer logs the parts. :func:`training_rows` turns an iteration's scored rows into
+the rows these losses read.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
+from typing import Callable
+
+import datasets
 import torch
 
 from ..losses import (
@@ -21,12 +27,64 @@ from ..losses import (
     reference_model,
     self_distill_loss,
     target_loss,
+    target_loss_backward,
     token_awr_loss,
     token_kl,
 )
-from ..scoring import token_logprobs
+from ..scoring import encode_prompt, token_logprobs
+from ..targets import WEIGHTS_COLUMN
 
-__all__ = ["micro_batch_loss"]
+__all__ = ["training_rows", "check_training_rows", "micro_batch_loss", "trains_in_chunks", "chunked_target_backward"]
+
+
+def _finite(values: list[float]) -> list[float]:
+    """``values`` with NaN/inf replaced by 0 (a row with unusable scores trains with weight 0, but
+    a NaN times 0 would still be NaN)."""
+    return [v if math.isfinite(v) else 0.0 for v in values]
+
+
+def training_rows(data: datasets.Dataset, tokenizer, completion_ids: Callable[[str], list[int]],
+                  loss_type: str) -> list[dict]:
+    """The rows the update trains on, from an iteration's scored rows ``data`` (its
+    ``train_weights`` column), the prompts encoded with ``tokenizer`` and each action's tokens from
+    ``completion_ids``:
+
+    * ``loss_type="target"``: every state, with ``action_ids`` (the K actions' tokens) and
+      ``weights`` (pi* over them);
+    * the token-level losses: the states whose answer named an action (``action_index >= 0``) and
+      that have weights, with ``completion_ids`` (the taken action's tokens) and one weight per
+      token; ``self_distill`` adds ``teacher`` and ``old_logp`` (pi'_k and pi_k of the taken
+      tokens, NaN/inf as 0) and ``row`` (the row's number in ``data``, that of its vocabulary
+      teacher).
+    """
+    rows = []
+    if not len(data):
+        return rows
+    distill = loss_type == "self_distill"
+    teacher = data["token_logprobs_icl"] if distill else [None] * len(data)
+    acted = data["token_logprobs_base"] if distill else [None] * len(data)
+    for r, (prompt, actions, index, weights) in enumerate(
+            zip(data["prompt"], data["actions"], data["action_index"], data[WEIGHTS_COLUMN])):
+        if loss_type == "target":
+            rows.append({"prompt_ids": encode_prompt(tokenizer, prompt),
+                         "action_ids": [completion_ids(a) for a in actions], "weights": weights})
+        elif index >= 0 and weights:
+            row = {"prompt_ids": encode_prompt(tokenizer, prompt),
+                   "completion_ids": completion_ids(actions[index]), "weights": weights}
+            if distill:   # pi'_k(y_i) and pi_k(y_i) of the taken tokens; the vocabulary teacher by row number
+                row.update(teacher=_finite(teacher[r]), old_logp=_finite(acted[r]), row=r)
+            rows.append(row)
+    return rows
+
+
+def check_training_rows(iteration: int, steps: int, rows: int) -> None:
+    """Refuse an iteration of no ``steps`` (every episode empty or dropped), and warn about one
+    whose steps gave no trainable ``rows`` (its optimizer steps are then skipped)."""
+    if not steps:
+        raise RuntimeError(f"iteration {iteration} produced no training rows (every episode empty or dropped)")
+    if not rows:
+        warnings.warn(f"iteration {iteration}: none of its {steps} steps can be trained on (every answer "
+                      "named no action); its optimizer steps are skipped")
 
 
 def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[torch.Tensor] | None = None
@@ -88,3 +146,22 @@ def _distillation_loss(rows: list[dict], logits: torch.Tensor, targets: torch.Te
         logits, targets, mask, teacher, mode=args.distillation_mode, alpha=args.distillation_alpha,
         topk=args.distillation_topk, add_tail=args.distillation_add_tail,
         old_logp=pad_rows([r["old_logp"] for r in rows], token_logp), is_clip=args.distillation_is_clip)
+
+
+def trains_in_chunks(args, plain_process: bool) -> bool:
+    """Whether a micro-batch is trained in chunks (:func:`chunked_target_backward`): the target
+    loss without a KL term, ``update_chunk_size`` below the micro-batch, in a ``plain_process``
+    (no DDP or DeepSpeed, whose gradient hooks expect one backward per forward; no fp16 loss
+    scaler)."""
+    return (args.loss_type == "target" and args.kl_coef == 0
+            and 0 < args.update_chunk_size < args.per_device_train_batch_size and plain_process)
+
+
+def chunked_target_backward(model, rows: list[dict], args, scale: float) -> torch.Tensor:
+    """The target loss of ``rows`` and its gradient in chunks of ``args.update_chunk_size``
+    states (:func:`ricol_trl.losses.target_loss_backward`): the gradient, times ``scale``, is added
+    to the trainable parameters' ``.grad`` only when the loss is finite. Returns the loss
+    (detached, unscaled)."""
+    return target_loss_backward(model, [r["prompt_ids"] for r in rows], [r["action_ids"] for r in rows],
+                                [r["weights"] for r in rows], args.rollout_temperature,
+                                chunk_size=args.update_chunk_size, scale=scale)
