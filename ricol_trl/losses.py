@@ -5,7 +5,7 @@ Training rows are plain records (docs/method.md, section 8) built from a scored 
 * ``"target"`` loss -- one row per state: ``prompt_ids``, the token ids of every action of the
   set (``action_ids``, K lists), and ``weights`` = pi*(a|x) over the K actions (they sum to 1);
 * ``"token_awr"`` loss -- one row per state: ``prompt_ids``, the taken action's ``completion_ids``
-  and ``token_weights``, one clipped, batch-normalised AWR weight per completion token;
+  and ``weights``, one clipped, batch-normalised AWR weight per completion token;
 * ``"self_distill"`` loss -- one row per state: ``prompt_ids``, the taken action's
   ``completion_ids``, the teacher pi'_k's log-probs at those tokens (of the taken tokens, or over
   the vocabulary) and pi_k's own token log-probs (for the importance ratio).
