@@ -25,7 +25,6 @@ from typing import Any, Callable
 import datasets
 import torch
 
-from .advantages import REFLECTED_ESTIMATORS
 from .reflectors import ReflectionCache, reflect_dataset
 from .ricl import add_advantages, score_with_feedback
 from .scoring import ActionScorer
@@ -182,7 +181,7 @@ def build_iteration(data: datasets.Dataset, args, *, reflector: Any, scorers: Sc
     counts = dict(counts or {})
     times = {}
     started = time.perf_counter()
-    data = reflect(data, args, reflector, reflection_cache) if args.advantage_estimator in REFLECTED_ESTIMATORS else data
+    data = reflect(data, args, reflector, reflection_cache)   # rows as they are for the return-based estimators
     times["time/reflect"] = time.perf_counter() - started
 
     started = time.perf_counter()
