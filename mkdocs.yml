@@ -101,5 +101,6 @@ nav:
       - ricol_trl.losses: api/losses.md
       - ricol_trl.grpo: api/grpo.md
       - ricol_trl.models: api/models.md
+      - ricol_trl.synced: api/synced.md
       - ricol_trl.durability: api/durability.md
       - ricol_trl.cli: api/cli.md

@@ -22,6 +22,10 @@ with ``--config`` (keys are the flag names with underscores); flags on the comma
 ``--adapter`` puts a trained adapter (``save_model``'s folder or a Hub id) on the ``--model`` it
 was trained from; the success rate is printed with its 95 % Wilson interval.
 
+Both commands check what the flags can get wrong -- the environment ids, the reflector, a
+``--model`` / ``--adapter`` written as a local path where no folder is, the output folder --
+before any weights load, and stop at the first mistake with one line naming it.
+
 ``ricol-trl view`` writes one self-contained HTML page of a run's trajectories (an episode list,
 the learning curves, every step's state picture, pi and pi', feedback and advantages) and prints
 its size; ``--serve`` then serves it on 127.0.0.1 (docs/viewer.md).
@@ -40,7 +44,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Sequence
 
-__all__ = ["main", "build_parser", "train_parser", "TrainScriptArguments", "expert_reflector", "load_adapter"]
+__all__ = ["main", "build_parser", "train_parser", "TrainScriptArguments", "TRAIN_REFLECTORS", "expert_reflector",
+           "load_adapter", "check_adapter"]
 
 
 def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
@@ -258,60 +263,112 @@ def train_command(argv: Sequence[str]) -> int:
     return 0
 
 
-def run_train(argv: Sequence[str]) -> dict:
-    """Parse ``ricol-trl train`` options (YAML, then flags), train, evaluate; return the figures."""
-    parser = train_parser()
-    script, config = parser.parse_args_into_dataclasses(args=_train_argv(parser, argv))
+#: the values of ``--reflector``
+TRAIN_REFLECTORS = ("expert", "trajectory", "self", "openai", "none")
+#: what a ``--model`` / ``--adapter`` written as a missing path should be instead
+_MODEL_FIX = "give a model folder that exists, a Hub id ('name' or 'namespace/name'), 'default' or 'tiny'"
+_ADAPTER_FIX = "give the output_dir of a ricol-trl train run (or a checkpoint-N folder) or a Hub id of a saved adapter"
+
+
+def _check_path_flag(command: str, flag: str, value: str | None, fix: str) -> None:
+    """Exit with one line naming ``flag`` when its value is written as a local path where no
+    folder is (:func:`ricol_trl.models.model_path_problem`): a mistyped folder then fails before
+    any weights load, not in the Hub client's "Repo id must be in the form ..."."""
+    from .models import model_path_problem
+
+    problem = model_path_problem(value) if value else None
+    if problem is not None:
+        raise SystemExit(f"ricol-trl {command}: {flag} {value}: {problem}; {fix}")
+
+
+def _train_reflector(script: TrainScriptArguments, config, envs: list[str]):
+    """The reflector the flags name, built before the model loads (an unknown name, an option it
+    does not take or an environment it cannot read fails here), or ``None``: the estimator reads
+    no reflector, ``--reflector none``, no environment, or ``self`` (:class:`HFReflector` on the
+    policy model, which :func:`run_train` builds once the model is loaded)."""
     from .advantages import REFLECTED_ESTIMATORS
-    from .trainer import RICOLTrainer
 
-    envs = [e.strip() for e in script.env.split(",") if e.strip()]
-    reflector = None
-    if config.advantage_estimator in REFLECTED_ESTIMATORS and script.reflector != "none":
-        if script.reflector in ("expert", "trajectory"):
-            from .reflectors import make_reflector
+    if script.reflector not in TRAIN_REFLECTORS:
+        raise SystemExit(f"ricol-trl train: --reflector must be expert, trajectory, self, openai or none, got {script.reflector!r}")
+    prompt_options = _prompt_options(script.reflector_prompt)
+    if config.advantage_estimator not in REFLECTED_ESTIMATORS or script.reflector in ("none", "self") or not envs:
+        return None
+    if script.reflector == "openai":
+        from .reflectors import OpenAIReflector
 
-            reflector = make_reflector(script.reflector, envs[0], style=script.reflector_style,
-                                       unseen=script.reflector_unseen)
-            # the expert serves the first environment's family (as ever); the trajectory reflector
-            # must read every environment, or the others' steps would silently get no feedback
-            if script.reflector == "trajectory":
-                for env_id in envs[1:]:
-                    make_reflector("trajectory", env_id)   # raises for an environment it cannot read
-        elif script.reflector == "openai":
-            from .reflectors import OpenAIReflector
+        if not script.reflector_model:
+            raise SystemExit("ricol-trl train: --reflector openai needs --reflector_model")
+        reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url, **prompt_options)
+    else:
+        from .reflectors import make_reflector
 
-            if not script.reflector_model:
-                raise SystemExit("ricol-trl train: --reflector openai needs --reflector_model")
-            reflector = OpenAIReflector(script.reflector_model, base_url=script.reflector_base_url,
-                                        **_prompt_options(script.reflector_prompt))
-        elif script.reflector != "self":
-            raise SystemExit(f"ricol-trl train: --reflector must be expert, trajectory, self, openai or none, got {script.reflector!r}")
-    if script.feedback_accuracy is not None and reflector is not None:
+        reflector = make_reflector(script.reflector, envs[0], style=script.reflector_style, unseen=script.reflector_unseen)
+        # the expert serves the first environment's family (as ever); the trajectory reflector
+        # must read every environment, or the others' steps would silently get no feedback
+        if script.reflector == "trajectory":
+            for env_id in envs[1:]:
+                make_reflector("trajectory", env_id)   # raises for an environment it cannot read
+    if script.feedback_accuracy is not None:
         from .reflectors import NoisyReflector
 
         reflector = NoisyReflector(reflector, accuracy=script.feedback_accuracy, seed=config.seed)
-    peft_config = None
-    if script.lora_r > 0:
-        from peft import LoraConfig
+    return reflector
 
-        targets = script.lora_target_modules
-        peft_config = LoraConfig(r=script.lora_r, lora_alpha=script.lora_alpha, lora_dropout=0.0,
-                                 target_modules=targets if targets == "all-linear" else targets.split(","),
-                                 task_type="CAUSAL_LM")
+
+def _check_train_before_loading(script: TrainScriptArguments, config, envs: list[str], peft_config):
+    """``(reflector, train_dataset)``: everything the flags can get wrong, checked before the
+    weights load (minutes for a large model), in this order: every environment id (made once,
+    with ``env_kwargs``: an unknown id names its close matches), the reflector
+    (:func:`_train_reflector`), the offline dataset and the feedback the estimator needs,
+    ``--model`` written as a local path where no folder is, the options that need adapters, and
+    last ``output_dir`` (writable), the only check that creates something. The trainer checks
+    the same again, on what it is given."""
+    from .trainer import inputs, storage
+
+    inputs.check_environments(config, envs, None, offline=bool(script.train_dataset))
+    reflector = _train_reflector(script, config, envs)
     train_dataset = None
     if script.train_dataset:
         from .trajectories import load_trajectories
 
         train_dataset = load_trajectories(script.train_dataset)
-    from .models import DEFAULT_MODEL_NAME, load_model
+    # --reflector self is built on the model once it is loaded: here it counts as given
+    self_reflects = reflector is None and script.reflector == "self" and config.advantage_estimator == "ricl"
+    inputs.check_data(config, envs or None, "self" if self_reflects else reflector, train_dataset)
+    _check_path_flag("train", "--model", script.model, _MODEL_FIX)
+    inputs.check_adapters(config, adapters=peft_config is not None)
+    storage.check_writable(config.output_dir)
+    return reflector, train_dataset
 
+
+def _lora_config(script: TrainScriptArguments):
+    """The ``LoraConfig`` of the ``--lora_*`` flags, or ``None`` for ``--lora_r 0`` (the whole model trains)."""
+    if script.lora_r <= 0:
+        return None
+    from peft import LoraConfig
+
+    targets = script.lora_target_modules
+    return LoraConfig(r=script.lora_r, lora_alpha=script.lora_alpha, lora_dropout=0.0,
+                      target_modules=targets if targets == "all-linear" else targets.split(","), task_type="CAUSAL_LM")
+
+
+def run_train(argv: Sequence[str]) -> dict:
+    """Parse ``ricol-trl train`` options (YAML, then flags), check them all before the model loads
+    (:func:`_check_train_before_loading`), train, evaluate; return the figures."""
+    parser = train_parser()
+    script, config = parser.parse_args_into_dataclasses(args=_train_argv(parser, argv))
+    from .models import DEFAULT_MODEL_NAME, load_model
+    from .trainer import RICOLTrainer
+
+    envs = [e.strip() for e in script.env.split(",") if e.strip()]
+    peft_config = _lora_config(script)
+    reflector, train_dataset = _check_train_before_loading(script, config, envs, peft_config)
     model, tokenizer = load_model(None if script.model == "default" else script.model)
     if script.reflector == "self" and reflector is None and config.advantage_estimator == "ricl":
         from .reflectors import HFReflector
 
         reflector = HFReflector(model, tokenizer, **_prompt_options(script.reflector_prompt))
-    trainer = RICOLTrainer(model, args=config, env=envs if len(envs) > 1 else envs[0], reflector=reflector,
+    trainer = RICOLTrainer(model, args=config, env=envs[0] if len(envs) == 1 else envs or None, reflector=reflector,
                            train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config)
     trainer.model_id = DEFAULT_MODEL_NAME if script.model == "default" else script.model
     figures: dict = {"output_dir": config.output_dir,   # "auto" resolved: the precisions this run used
@@ -356,12 +413,11 @@ def load_adapter(model, tokenizer, adapter: str):
     """``(PeftModel, tokenizer)``: the trained adapter ``adapter`` (a folder written by
     ``save_model``, or a Hub id) on ``model``, for inference. A folder that holds a tokenizer (as
     ``save_model`` writes it) gives that tokenizer, else ``tokenizer`` is kept. A folder without
-    ``adapter_config.json`` is refused with a message saying what to give."""
+    ``adapter_config.json``, or a path where no folder is, is refused with a message saying what
+    to give (:func:`check_adapter`)."""
     from peft import PeftModel
 
-    if os.path.isdir(adapter) and not os.path.isfile(os.path.join(adapter, "adapter_config.json")):
-        raise SystemExit(f"ricol-trl eval: {adapter} holds no adapter_config.json; give the output_dir of a "
-                         "ricol-trl train run (or a checkpoint-N folder) or a Hub id of a saved adapter")
+    check_adapter(adapter)
     model = PeftModel.from_pretrained(model, adapter)
     model.eval()
     if os.path.isfile(os.path.join(adapter, "tokenizer_config.json")):
@@ -369,6 +425,41 @@ def load_adapter(model, tokenizer, adapter: str):
 
         tokenizer = AutoTokenizer.from_pretrained(adapter)
     return model, tokenizer
+
+
+def check_adapter(adapter: str) -> None:
+    """Exit with one line when ``--adapter`` cannot be an adapter, seen without loading anything:
+    written as a local path where no folder is, or a folder without ``adapter_config.json``."""
+    _check_path_flag("eval", "--adapter", adapter, _ADAPTER_FIX)
+    if os.path.isdir(adapter) and not os.path.isfile(os.path.join(adapter, "adapter_config.json")):
+        raise SystemExit(f"ricol-trl eval: {adapter} holds no adapter_config.json; {_ADAPTER_FIX}")
+
+
+def _check_eval_before_loading(args: argparse.Namespace, envs: list[str]) -> None:
+    """``ricol-trl eval``'s flags checked before any weights load, each failing in one line:
+    every environment id (made once: an unknown id names its close matches), ``--model`` written
+    as a local path where no folder is, ``--adapter`` (:func:`check_adapter`), and last
+    ``--output-dir`` (writable; created when missing)."""
+    from .envs import make_env
+    from .trainer.storage import check_writable
+
+    if not envs:
+        raise SystemExit("ricol-trl eval: --env names no environment; give an id such as babyai/goto")
+    for env_id in envs:
+        try:
+            made = make_env(env_id)
+        except ValueError as error:
+            raise SystemExit(f"ricol-trl eval: {error}") from None
+        if hasattr(made, "close"):
+            made.close()
+    if args.policy != "random":
+        _check_path_flag("eval", "--model", args.model, _MODEL_FIX)
+        if args.adapter:
+            check_adapter(args.adapter)
+    try:
+        check_writable(args.output_dir, "--output-dir", "the trajectories and summary.json could not be saved")
+    except PermissionError as error:
+        raise SystemExit(f"ricol-trl eval: {error}") from None
 
 
 def _trained_seeds(run_dir: str) -> set[int]:
@@ -387,7 +478,8 @@ def _trained_seeds(run_dir: str) -> set[int]:
 
 
 def run_eval(args: argparse.Namespace) -> dict:
-    """Play the episodes ``args`` describe; save and return the summary."""
+    """Play the episodes ``args`` describe (the flags checked first, before the model loads:
+    :func:`_check_eval_before_loading`); save and return the summary."""
     import torch
 
     from .models import load_model
@@ -395,6 +487,7 @@ def run_eval(args: argparse.Namespace) -> dict:
     from .trajectories import success_interval, summarize
 
     envs = [e.strip() for e in str(args.env).split(",") if e.strip()]
+    _check_eval_before_loading(args, envs)
     started = time.perf_counter()
     if args.policy == "random":
         policy = RandomPolicy(seed=args.seed)

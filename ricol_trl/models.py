@@ -5,6 +5,8 @@
 * :func:`make_tiny_model` -- a small Llama or Qwen2 built from a config with a tokenizer trained on
   the spot and a ChatML chat template: fully offline and deterministic under a seed (for tests).
 * :func:`load_model` -- any of the above, a local folder or a Hub id, by name.
+* :func:`check_model_path` -- refuses, before anything loads, a name written as a local path
+  (:func:`looks_like_path`) where no folder is.
 * :func:`preferred_precision` -- ``"bf16"`` where the hardware runs it natively, else ``"fp32"``;
   ``$RICOL_TRL_PRECISION`` forces it for the whole process.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -29,12 +32,20 @@ __all__ = [
     "make_tiny_model",
     "make_tiny_tokenizer",
     "load_model",
+    "looks_like_path",
+    "model_path_problem",
+    "check_model_path",
     "preferred_precision",
 ]
 
 DEFAULT_MODEL_NAME = "HuggingFaceTB/SmolLM2-135M-Instruct"
 _GGUF_FILE = "SmolLM2-135M-Instruct.Q4_1.gguf"
 _CACHE_ENV = "RICOL_TRL_CACHE"
+#: The names :func:`load_model` makes itself (no folder, no Hub).
+_OWN_NAMES = (None, "default", DEFAULT_MODEL_NAME, "tiny", "tiny-llama", "tiny-qwen2")
+#: A Hub repo id as huggingface_hub validates it: ``name`` or ``namespace/name``, each part of word
+#: characters, ``-`` and ``.``, starting and ending with a word character (``--`` and ``..`` refused).
+_HUB_ID = re.compile(r"(?:\w(?:[\w.-]*\w)?/)?\w(?:[\w.-]{0,94}\w)?")
 
 CHATML_TEMPLATE = (
     "{% for message in messages %}"
@@ -220,6 +231,45 @@ def make_tiny_model(
     return model, tokenizer
 
 
+def looks_like_path(name: str) -> bool:
+    """Whether ``name`` is written as a local path, which no Hub repo id can be: it starts with
+    ``/``, ``./``, ``../`` or ``~``, is ``.`` or ``..``, holds the platform's separator other than
+    ``/`` (``\\`` on Windows), or is not of the Hub's form ``name`` / ``namespace/name`` (more than
+    one ``/``, a ``:``, a space, ``..``). ``outputs/run`` could be either: it is not a path here."""
+    if name.startswith(("/", "./", "../", "~")) or name in (".", ".."):
+        return True
+    if any(sep and sep != "/" and sep in name for sep in (os.sep, os.altsep)):
+        return True
+    return _HUB_ID.fullmatch(name) is None or ".." in name or "--" in name
+
+
+def model_path_problem(name_or_path: str | os.PathLike | None) -> str | None:
+    """Why ``name_or_path`` cannot be a model folder, found without loading anything:
+    ``"no such directory"`` when it is written as a local path (:func:`looks_like_path`) and
+    nothing is there, ``"not a directory"`` when a file is; ``None`` for an existing folder, a
+    name :func:`load_model` makes itself (``"default"``, ``"tiny"``) and anything that may be a
+    Hub id (whether the Hub has it is known only once it is asked)."""
+    if name_or_path in _OWN_NAMES:
+        return None
+    name = os.fspath(name_or_path)
+    path = os.path.expanduser(name)
+    if os.path.isdir(path):
+        return None
+    if os.path.exists(path):
+        return "not a directory"
+    return "no such directory" if looks_like_path(name) else None
+
+
+def check_model_path(name_or_path: str | os.PathLike | None) -> None:
+    """Raise ``FileNotFoundError`` (naming the path) when :func:`model_path_problem` finds one:
+    a mistyped folder then fails here, in a line that says so, rather than in the Hub client's
+    "Repo id must be in the form ..." after the other inputs were prepared."""
+    problem = model_path_problem(name_or_path)
+    if problem is not None:
+        raise FileNotFoundError(f"model {os.fspath(name_or_path)!r}: {problem}; give a model folder that exists "
+                                "(config.json and weights), a Hub id ('name' or 'namespace/name'), 'default' or 'tiny'")
+
+
 def load_model(
     name_or_path: str | None = None,
     dtype: torch.dtype | str = torch.float32,
@@ -231,8 +281,11 @@ def load_model(
     ``None``, ``"default"`` or ``"HuggingFaceTB/SmolLM2-135M-Instruct"`` give
     :func:`load_default_model` (offline); ``"tiny"`` / ``"tiny-qwen2"`` give :func:`make_tiny_model`;
     anything else goes to ``AutoModelForCausalLM.from_pretrained`` (a local folder, or a Hub id where
-    the network allows). ``trust_remote_code`` stays off unless you turn it on.
+    the network allows; ``~`` is expanded). A name written as a local path where no folder is
+    raises ``FileNotFoundError`` naming it (:func:`check_model_path`) before anything loads.
+    ``trust_remote_code`` stays off unless you turn it on.
     """
+    check_model_path(name_or_path)
     if isinstance(dtype, str):
         dtype = getattr(torch, dtype)
     if name_or_path in (None, "default", DEFAULT_MODEL_NAME):
@@ -242,6 +295,8 @@ def load_model(
         return model.to(dtype=dtype, device=_device(device)), tokenizer
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
+    if os.fspath(name_or_path).startswith("~"):   # from_pretrained would take "~/m" for a Hub id
+        name_or_path = os.path.expanduser(name_or_path)
     model = AutoModelForCausalLM.from_pretrained(name_or_path, dtype=dtype, trust_remote_code=trust_remote_code)
     tokenizer = AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=trust_remote_code)
     model.eval()

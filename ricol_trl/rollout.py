@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import random
 import warnings
+from copy import deepcopy
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import datasets
 import torch
 
-from .envs import TimeLimit, make_env, parse_action, validate_action_set
+from .envs import TimeLimit, as_text_env, make_env, parse_action, validate_action_set
 from .prompts import build_conversation, build_messages
 from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
@@ -170,15 +171,33 @@ class GenerationPolicy:
         return decisions
 
 
-EnvSpec = Any  # an env id string, a zero-argument factory, or a text-env instance
+EnvSpec = Any  # an env id string, a zero-argument factory (a class too), or an instance; TRL environments too
 
 
-def _make(spec: EnvSpec, env_kwargs: dict[str, Any]):
+def _is_factory(spec: EnvSpec) -> bool:
+    """Whether ``spec`` builds environments: a class (even one with a ``step`` method), or a
+    callable that is not itself an environment."""
+    return isinstance(spec, type) or (callable(spec) and not hasattr(spec, "step") and not hasattr(spec, "reset"))
+
+
+def _make(spec: EnvSpec, env_kwargs: dict[str, Any], copy: bool = False):
+    """The environment ``spec`` names, as a text environment (:func:`~ricol_trl.envs.as_text_env`:
+    a TRL ``environment_factory`` environment is wrapped). An instance is played as it is, or with
+    ``copy=True`` as a deep copy (a slot besides the first: one object cannot play two episodes at
+    once)."""
     if isinstance(spec, str):
         return make_env(spec, **env_kwargs)
-    if callable(spec) and not hasattr(spec, "step"):
-        return spec()
-    return spec
+    if _is_factory(spec):
+        return as_text_env(spec())
+    if copy:
+        try:
+            spec = deepcopy(spec)
+        except Exception as error:
+            raise TypeError(f"the environment instance {type(spec).__name__} plays in several slots side by side "
+                            f"(num_envs > 1), each needing its own copy, and cannot be copied ({type(error).__name__}: "
+                            f"{error}): give its class or a factory instead (env=MyEnv or env=lambda: MyEnv(...)), "
+                            "or num_envs=1") from error
+    return as_text_env(spec)
 
 
 @dataclass
@@ -229,6 +248,8 @@ class _Episodes:
         self.max_env_failures, self.on_episode_end, self.bar = max_env_failures, on_episode_end, bar
         # one environment object per (slot, spec kind); reusing them across episodes avoids rebuilding
         self.pool: dict[tuple[int, int], Any] = {}
+        # pool entries that are an instance the caller gave (not built, not copied): the caller's to close
+        self.borrowed: set[tuple[int, int]] = set()
         self.slots: list[_Slot | None] = []
         self.next_episode = 0
         self.quota = num_episodes
@@ -245,8 +266,11 @@ class _Episodes:
         self.dropped.append(DroppedEpisode(episode, episode_seed, f"{type(error).__name__}: {error}"))
         warnings.warn(f"episode {episode} (seed {episode_seed}) dropped: the environment raised "
                       f"{type(error).__name__}: {error}")
-        broken = self.pool.pop((slot_index, episode % len(self.specs)), None)
-        if broken is not None and hasattr(broken, "close"):
+        key = (slot_index, episode % len(self.specs))
+        broken = self.pool.pop(key, None)
+        if key in self.borrowed:
+            self.borrowed.discard(key)
+        elif broken is not None and hasattr(broken, "close"):
             try:
                 broken.close()
             except Exception:
@@ -270,7 +294,12 @@ class _Episodes:
             else:
                 episode_seed = self.extra_seeds[episode - self.num_episodes]
             if key not in self.pool:   # a bad id or factory is a configuration error: it raises
-                env = _make(self.specs[kind], self.env_kwargs)
+                # an instance given as a spec plays in its first slot; the other slots play copies
+                spec = self.specs[kind]
+                shared = any(k == kind and s != slot_index for s, k in self.pool)
+                env = _make(spec, self.env_kwargs, copy=shared)
+                if not shared and not isinstance(spec, str) and not _is_factory(spec):
+                    self.borrowed.add(key)
                 self.pool[key] = TimeLimit(env, self.max_episode_steps) if self.max_episode_steps is not None else env
             env = self.pool[key]
             try:
@@ -304,7 +333,11 @@ class _Episodes:
         self.slots[slot_index] = self.start(slot_index)
 
     def close(self) -> None:
-        for env in self.pool.values():
+        """Close the environments the rollout built or copied (an instance the caller gave is its own
+        to close: the next rollout plays it again)."""
+        for key, env in self.pool.items():
+            if key in self.borrowed:
+                continue
             close = getattr(env, "close", None)
             if close is not None:
                 close()
@@ -336,8 +369,13 @@ def run_rollouts(
     Args:
         policy: a :class:`ScoringPolicy`, :class:`GenerationPolicy`, :class:`RandomPolicy` or
             anything with the same ``act`` method.
-        envs: an environment id (``"babyai/goto"``), a factory, an instance, or a list of these;
-            episode i runs on ``envs[i % len(envs)]``'s kind of environment.
+        envs: an environment id (``"babyai/goto"``), a factory (a class too), an instance, or a list
+            of these; episode i runs on ``envs[i % len(envs)]``'s kind of environment. Each of the
+            ``num_envs`` slots builds its own environment; an instance plays in the first slot that
+            uses it and deep copies of it in the others, and is not closed (the rollout closes only
+            the environments it built or copied). An environment written for TRL's
+            ``GRPOTrainer(environment_factory=...)`` is wrapped in
+            :class:`~ricol_trl.envs.TRLEnvironmentAdapter` (:func:`~ricol_trl.envs.as_text_env`).
         num_episodes: how many episodes to complete (> 0).
         num_envs: environments live at once (each step scores all of them in one batch).
         seed: episode i is reset with seed ``seed + i`` (unless ``seeds`` is given).

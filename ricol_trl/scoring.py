@@ -45,6 +45,8 @@ from typing import Sequence
 
 import torch
 
+from .synced import forwards_synced, local_tensor
+
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
     "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
@@ -349,7 +351,11 @@ def output_cache(output):
 
 
 def _decoder_and_head(model):
-    """The transformer body and the vocabulary projection of a causal LM (PEFT-wrapped or not)."""
+    """The transformer body and the vocabulary projection of a causal LM (PEFT-wrapped or not);
+    ``(None, None)`` when its forwards must be calls of the whole model (sharded or synchronised,
+    :func:`ricol_trl.synced.forwards_synced`)."""
+    if forwards_synced(model):
+        return None, None
     base = model.get_base_model() if hasattr(model, "get_base_model") else model
     decoder = base.get_decoder() if hasattr(base, "get_decoder") else None
     head = base.get_output_embeddings() if hasattr(base, "get_output_embeddings") else None
@@ -757,7 +763,7 @@ class ActionScorer:
             self._tuner_layers = [m for m in self.model.modules() if isinstance(m, BaseTunerLayer)]
         disabled = sum(bool(m.disable_adapters) for m in self._tuner_layers)
         active = tuple(self._tuner_layers[0].active_adapters) if self._tuner_layers else ()
-        probe = tuple(float(p.detach().reshape(-1)[:: self.PROBE_STRIDE].double().sum())
+        probe = tuple(float(local_tensor(p).detach().reshape(-1)[:: self.PROBE_STRIDE].double().sum())
                       for p in self.model.parameters() if p.requires_grad)
         return sum(p._version for p in self.model.parameters()), probe, disabled, active
 

@@ -32,8 +32,9 @@ def page_namespace(tmp_path, monkeypatch):
 
 def test_the_page_has_its_examples():
     blocks = python_blocks(PAGE.read_text())
-    assert len(blocks) == 7
-    assert "class NumberLine(TextEnv)" in blocks[0] and "class NumberLineExpert(Reflector)" in blocks[3]
+    assert len(blocks) == 8
+    assert "class NumberLine(TextEnv)" in blocks[0] and "class NumberLineExpert(Reflector)" in blocks[4]
+    assert "class GuessTheNumber:" in blocks[3]   # an environment written for TRL's GRPOTrainer
 
 
 def test_every_code_block_of_extending_md_runs(page_namespace, tmp_path):
@@ -46,6 +47,13 @@ def test_every_code_block_of_extending_md_runs(page_namespace, tmp_path):
     # the environment: registered, checked, rolled out with its true state recorded
     ns["check_text_env"](ns["make_env"]("numberline", length=4))   # raises naming a broken rule
     assert len(set(ns["trajectories"]["episode_id"])) == 4 and all(ns["trajectories"]["env_state"])
+    # the TRL environment: its tools are the actions, its get_reward() the reward of each episode's last step
+    guesses = ns["guesses"]
+    assert ns["game"].actions == ["higher", "lower", "submit"] and set(guesses["action_played"]) <= {"higher", "lower", "submit"}
+    assert len(set(guesses["episode_id"])) == 4 and set(guesses["env_id"]) == {"GuessTheNumber"}
+    for row in guesses:
+        last = row["terminated"] or row["truncated"]
+        assert row["reward"] == 0.0 or (last and row["action_played"] == "submit")
     # the reflector: feedback and optimal actions on every step, and a cache that answers them all again
     reflected = ns["reflected"]
     assert all(f[0].endswith("is the best action here.") for f in reflected["feedback"])

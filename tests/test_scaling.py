@@ -5,6 +5,10 @@ update falls back to whole prompts) and bf16 weights through ``model_init_kwargs
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -138,3 +142,25 @@ def test_bf16_weights_through_model_init_kwargs(tmp_path):
     dtypes = {p.dtype for n, p in trainer.model.named_parameters() if "lora_" not in n}
     assert dtypes == {torch.bfloat16}
     _train(trainer)
+
+
+# ------------------------------------------------------------------ benchmarks/gpu_check.sh
+def _gpu_check(*args: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks/gpu_check.py"), *args], capture_output=True,
+                          text=True, timeout=600, cwd=str(ROOT), env={**os.environ, "OMP_NUM_THREADS": "1", **env})
+
+
+def test_gpu_check_smoke_run_reports_the_updates_tokens_per_second(tmp_path):
+    out = tmp_path / "gpu_check.json"
+    result = _gpu_check("--device", "cpu", "--models", "tiny", "--episodes", "2", "--output", str(out))
+    assert result.returncode == 0, result.stderr[-2000:]
+    (run,) = json.loads(out.read_text())["runs"]
+    assert run["model"] == "tiny" and run["rows"] > 0 and run["update_steps"] >= 1
+    # the update forwarded at least every row's prompt once, with gradients
+    assert run["update_tokens"] > run["rows"] and run["update_tokens_per_s"] > 0
+    assert set(run["times"]) >= {"time/rollout", "time/score", "time/train"}
+
+
+def test_gpu_check_refuses_without_a_gpu():
+    result = _gpu_check("--models", "tiny", CUDA_VISIBLE_DEVICES="")
+    assert result.returncode == 2 and "no CUDA GPU visible" in result.stderr

@@ -15,7 +15,7 @@ import ricol_trl
 ROOT = pathlib.Path(ricol_trl.__file__).parent
 
 #: The data flow, upstream first: a part may import only the parts before it.
-ORDER = ["durability", "envs", "experts", "prompts", "scoring", "trajectories", "models", "rollout", "reflectors",
+ORDER = ["durability", "synced", "envs", "experts", "prompts", "scoring", "trajectories", "models", "rollout", "reflectors",
          "advantages", "targets", "ricl", "iteration", "losses", "trainer", "grpo", "viewer", "cli"]
 
 

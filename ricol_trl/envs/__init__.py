@@ -1,9 +1,11 @@
 """Text environments and their registry.
 
 ``make_env("babyai/goto")``, ``make_env("babaisai/goto_win")`` or ``make_env("keydoor")`` build an
-environment from its id. Each family lives in its own module, which exposes ``ENV_IDS`` (the ids
-it serves, without the family prefix) and ``make(name, **kwargs)``; families are imported only
-when first used, so importing :mod:`ricol_trl.envs` stays cheap.
+environment from its id; :func:`as_text_env` turns an environment written for TRL's
+``GRPOTrainer(environment_factory=...)`` into one (:class:`TRLEnvironmentAdapter`). Each family
+lives in its own module, which exposes ``ENV_IDS`` (the ids it serves, without the family prefix)
+and ``make(name, **kwargs)``; families are imported only when first used, so importing
+:mod:`ricol_trl.envs` stays cheap.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from typing import Any, Callable
 
 from .checker import TextEnvCheckError, check_text_env
 from .wrappers import OrderEnforcing, TextEnvWrapper, TimeLimit
+from .trl_environment import TRLEnvironmentAdapter, as_text_env
 from .base import (
     GymnasiumTextEnv,
     TextEnv,
@@ -40,6 +43,8 @@ __all__ = [
     "TextEnvWrapper",
     "OrderEnforcing",
     "TimeLimit",
+    "TRLEnvironmentAdapter",
+    "as_text_env",
 ]
 
 # family prefix -> module (relative to this package) that provides ENV_IDS and make(name, **kw)
@@ -52,7 +57,9 @@ _CUSTOM: dict[str, Callable[..., Any]] = {}
 
 
 def register_env(env_id: str, factory: Callable[..., Any]) -> None:
-    """Register ``factory(**kwargs) -> text env`` under ``env_id`` for :func:`make_env`."""
+    """Register ``factory(**kwargs) -> text env`` under ``env_id`` for :func:`make_env`. The factory
+    may also build a TRL environment (a class for ``GRPOTrainer(environment_factory=...)``):
+    :func:`make_env` wraps it with :func:`as_text_env`."""
     if not env_id or not isinstance(env_id, str):
         raise ValueError("env_id must be a non-empty string")
     _CUSTOM[env_id] = factory
@@ -79,7 +86,7 @@ def make_env(env_id: str, **kwargs: Any):
     Raises ``ValueError`` naming the closest known ids when ``env_id`` is unknown.
     """
     if env_id in _CUSTOM:
-        return OrderEnforcing(_CUSTOM[env_id](**kwargs))
+        return OrderEnforcing(as_text_env(_CUSTOM[env_id](**kwargs)))
     family, _, name = env_id.partition("/")
     if family in _FAMILIES:
         module = _family_module(family)

@@ -4,7 +4,10 @@
   ``RuntimeError`` (a rollout bug, never a silent extra step). :func:`~ricol_trl.envs.make_env`
   puts it around every environment it builds.
 * :class:`TimeLimit` -- truncates an episode after ``max_episode_steps`` steps (on top of the
-  environment's own limit); the rollout's ``max_episode_steps`` is this wrapper.
+  environment's own limit); the rollout's ``max_episode_steps`` is this wrapper. An environment
+  that scores an episode only at its end (:class:`~ricol_trl.envs.trl_environment.TRLEnvironmentAdapter`)
+  defines ``on_truncation() -> (reward, info)``: ``TimeLimit`` calls it on the step it cuts, and
+  adds the reward and info to that step, so a cut episode is scored too.
 
 A wrapper passes every attribute it does not define through to the environment it wraps
 (``env.actions``, ``env.max_steps``, ``env.state()``); ``env.unwrapped`` is the innermost one.
@@ -91,7 +94,11 @@ class OrderEnforcing(TextEnvWrapper):
 
 
 class TimeLimit(TextEnvWrapper):
-    """Truncate the episode after ``max_episode_steps`` steps unless it terminated at that step."""
+    """Truncate the episode after ``max_episode_steps`` steps unless it terminated at that step.
+
+    When it cuts an episode the environment did not end itself, and the environment has an
+    ``on_truncation()`` method, its ``(reward, info)`` is added to that last step: the environment
+    learns that its episode ended here and scores it (see the module docstring)."""
 
     def __init__(self, env: Any, max_episode_steps: int):
         if max_episode_steps < 1:
@@ -108,5 +115,12 @@ class TimeLimit(TextEnvWrapper):
         observation, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         if self._steps >= self.max_episode_steps and not terminated:
+            if not truncated:
+                # the environment cannot know that this step is its last one: tell it, so one that
+                # reads its reward at the episode's end (a TRL environment's get_reward) still does
+                settle = getattr(self.env, "on_truncation", None)
+                if callable(settle):
+                    extra_reward, extra_info = settle()
+                    reward, info = reward + extra_reward, {**info, **extra_info}
             truncated = True
         return observation, reward, terminated, truncated, info

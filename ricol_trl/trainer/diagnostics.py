@@ -10,6 +10,7 @@ dict of metrics; :class:`~ricol_trl.trainer.RICOLTrainer` calls them and logs wh
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from typing import Any, Callable
@@ -224,24 +225,26 @@ def agreement(scorer: ActionScorer, states: datasets.Dataset) -> dict[str, float
 
 # ------------------------------------------------------------------ distance from the base model
 def kl_to_base(scorer: ActionScorer, data: datasets.Dataset, reduce_sum: Reduce = None,
-               n: int = KL_STATES) -> dict[str, float]:
+               n: int = KL_STATES, forwards: Callable[[], Any] = contextlib.nullcontext) -> dict[str, float]:
     """``kl_to_base``: mean KL(pi_k || pi_base) over the action set on up to ``n`` of the
     iteration's states (evenly spaced), pi_k read from the rows (:func:`policy_column`) and
-    pi_base scored with the adapter disabled (:meth:`ActionScorer.reference`). Empty without
-    adapters."""
+    pi_base scored with the adapter disabled (:meth:`ActionScorer.reference`), in the context
+    ``forwards()`` gives (the trainer's synchronised forwards). Empty without adapters. A
+    process without rows adds nothing but still joins the sum over processes."""
     column = policy_column(data)
-    if not hasattr(scorer.model, "disable_adapter") or not len(data) or column is None:
+    if not hasattr(scorer.model, "disable_adapter") or column is None:
         return {}
     rows = sorted({int(i * len(data) / n) for i in range(min(n, len(data)))})
     subset = data.select(rows)
-    with scorer.reference():
-        reference = scorer.score(subset["prompt"], subset["actions"]).logprobs
+    with forwards():
+        with scorer.reference():
+            reference = scorer.score(subset["prompt"], subset["actions"]).logprobs if rows else None
     total = 0.0
     for b, current in enumerate(subset[column]):
         p = torch.tensor(current)
         total += float((p.exp() * (p - reference[b, : len(current)])).sum())
     total, count = _summed([total, float(len(rows))], reduce_sum)
-    return {"kl_to_base": total / count}
+    return {"kl_to_base": total / count} if count else {}
 
 
 # ------------------------------------------------------------------ the score memo

@@ -204,6 +204,18 @@ class RICOLConfig(TrainingArguments):
             ``output_dir/score_memo-rank<N>.bin`` with every iteration, read back when the trainer
             starts on that folder (a resume). ``0``
             turns it off (every state is scored).
+        synced_forwards (`bool` or `None`, defaults to `None`): make every process run the same
+            number of forward passes in each phase -- rollout, scoring, diagnostics, evaluation,
+            each micro-batch of the update (:class:`ricol_trl.synced.SyncedForwards`): a process
+            whose work ended early runs one-token forwards while another still runs real ones.
+            Sharded parameters (FSDP, DeepSpeed ZeRO-3) need it, as each forward gathers them from
+            every process; without it such a run hangs at the first phase whose work differs
+            between processes. ``None`` (default): on when accelerate's state is FSDP or DeepSpeed
+            ZeRO-3 (or the model's parameters are already sharded) and there are several
+            processes; ``True``/``False`` force it. While on, the scorer and the update call the
+            whole model (no separate decoder and LM head; the update's shared-prefix forward is
+            off, so each micro-batch makes exactly one forward with gradients), and the score memo
+            is off (a process sees only its shard of the weights it would fingerprint).
         save_trajectories (`bool`, defaults to `True`): save every iteration's scored trajectories
             under ``output_dir/trajectories/iteration-XXXX`` (needed to resume without redoing
             rollouts).
@@ -288,6 +300,7 @@ class RICOLConfig(TrainingArguments):
     scoring_precision: str = field(default="auto", metadata={"help": "'auto', 'fp32' or 'bf16': the precision the policy acts in."})
     critic_precision: str = field(default="auto", metadata={"help": "'fp32', 'bf16' or 'auto': the precision of in-context scoring and of pi_k in the target."})
     score_memo_size: int = field(default=200_000, metadata={"help": "States whose scores are kept and reused by the same scoring function (0: off)."})
+    synced_forwards: bool | None = field(default=None, metadata={"help": "Same number of forwards on every process (sharded models); None: on under FSDP/ZeRO-3."})
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
     learning_curve: bool = field(default=True, metadata={"help": "Write learning_curve.png after training."})
     min_free_disk_mb: float = field(default=100.0, metadata={"help": "Free disk space an iteration needs to start."})
@@ -343,6 +356,8 @@ class RICOLConfig(TrainingArguments):
             check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         check(self.updates_per_iteration is None or (isinstance(self.updates_per_iteration, int) and self.updates_per_iteration >= 1),
               f"updates_per_iteration must be None or an integer >= 1, got {self.updates_per_iteration!r}")
+        check(self.synced_forwards in (None, True, False),
+              f"synced_forwards must be True, False or None (on under FSDP or ZeRO-3), got {self.synced_forwards!r}")
         check(isinstance(self.score_memo_size, int) and self.score_memo_size >= 0,
               f"score_memo_size must be an integer >= 0 (0 turns the memo off), got {self.score_memo_size!r}")
         check(isinstance(self.eval_every_iterations, int) and self.eval_every_iterations >= 0,

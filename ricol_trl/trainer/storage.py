@@ -264,16 +264,18 @@ def resolve_resume(resume_from_checkpoint: str | bool | None, output_dir: str | 
 
 
 # ------------------------------------------------------------------------------------------- disk
-def check_writable(folder: str) -> None:
-    """Fail before any rollout when ``output_dir`` cannot take files (read-only, not a folder)."""
+def check_writable(folder: str, name: str = "output_dir",
+                   lost: str = "trajectories and checkpoints could not be saved") -> None:
+    """Fail before any rollout when ``folder`` cannot take files (read-only, not a folder, below a
+    file): ``PermissionError`` naming the option ``name``, the reason and what would be ``lost``.
+    Creates the folder when it is missing."""
     try:
         os.makedirs(folder, exist_ok=True)
         probe = Path(folder) / f".ricol-write-test-{os.getpid()}"
         probe.write_bytes(b"ok")
         probe.unlink()
     except OSError as error:
-        raise PermissionError(f"output_dir {folder!r} is not writable ({error.strerror or error}); "
-                              "trajectories and checkpoints could not be saved") from None
+        raise PermissionError(f"{name} {folder!r} is not writable ({error.strerror or error}); {lost}") from None
 
 
 def free_disk_bytes(folder: str | os.PathLike) -> int:

@@ -87,8 +87,8 @@ def check_training_rows(iteration: int, steps: int, rows: int) -> None:
                       "named no action); its optimizer steps are skipped")
 
 
-def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[torch.Tensor] | None = None
-                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[torch.Tensor] | None = None,
+                     share_prefix: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The loss on ``rows`` and its parts (``weighted_nll`` or ``distillation_loss``, and
     ``kl_to_base`` when ``args.kl_coef > 0``, detached).
 
@@ -97,21 +97,23 @@ def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[tor
     action's tokens, token-level losses: one weight per token); ``self_distill`` rows add
     ``teacher`` and ``old_logp`` (the taken tokens' log-probs under pi'_k and pi_k) and, for the
     vocabulary modes, ``row``: the index of their ``[n_tokens, V]`` teacher in
-    ``vocabulary_teacher``.
+    ``vocabulary_teacher``. ``share_prefix=False`` runs whole prompts: exactly one forward with
+    gradients (synchronised forwards need the same number on every process).
     """
     temperature = args.rollout_temperature
     prompts = [r["prompt_ids"] for r in rows]
     kl = None
     if args.loss_type == "target":
-        logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature)
+        logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature, share_prefix)
         loss = target_loss(logp, pad_rows([r["weights"] for r in rows], logp), valid)
         if args.kl_coef > 0:
             with reference_model(model) as reference:
-                logp_ref, _ = packed_action_logprobs(reference, prompts, [r["action_ids"] for r in rows], temperature)
+                logp_ref, _ = packed_action_logprobs(reference, prompts, [r["action_ids"] for r in rows], temperature,
+                                                     share_prefix)
             kl = action_set_kl(logp, logp_ref, valid)
     else:
         completions = [r["completion_ids"] for r in rows]
-        logits, targets, mask = completion_token_logits(model, prompts, completions, temperature)
+        logits, targets, mask = completion_token_logits(model, prompts, completions, temperature, share_prefix)
         if args.loss_type == "self_distill":
             loss = _distillation_loss(rows, logits, targets, mask, vocabulary_teacher, args)
         else:
@@ -119,7 +121,7 @@ def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[tor
             loss = token_awr_loss(token_logp, pad_rows([r["weights"] for r in rows], token_logp), mask)
         if args.kl_coef > 0:
             with reference_model(model) as reference:
-                logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature)
+                logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature, share_prefix)
             kl = token_kl(logits, logits_ref, mask)
     parts = {"distillation_loss" if args.loss_type == "self_distill" else "weighted_nll": loss.detach()}
     if kl is not None:
