@@ -19,14 +19,15 @@ import statistics
 
 from ricol_trl.models import load_default_model
 from ricol_trl.reflectors import HINDSIGHT_TEMPLATE, BabyAITrajectoryReflector, hindsight_views
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import episodes
 
 
 def play(num_episodes: int, max_steps: int, seed: int) -> list[list[dict]]:
     """``num_episodes`` uniform-random goto episodes of at most ``max_steps`` steps."""
-    ds = collect_rollouts(RandomPolicy(seed), "babyai/goto", num_episodes=num_episodes, num_envs=1, progress=False,
-                          max_episode_steps=max_steps, seed=seed)
+    # the reflector reads the observations and actions, not the policy's prompt: the default prompter does
+    ds = collect_rollouts(RandomPolicy(seed), "babyai/goto", num_episodes=num_episodes, num_envs=1, seed=seed,
+                          settings=RolloutSettings(max_episode_steps=max_steps, progress=False))
     return [ds.select(rows).to_list() for rows in episodes(ds).values()]
 
 

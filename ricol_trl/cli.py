@@ -44,6 +44,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Sequence
 
+from .prompts import DEFAULT_HISTORY_WINDOW, check_history_window
+
 __all__ = ["main", "build_parser", "train_parser", "TrainScriptArguments", "TRAIN_REFLECTORS", "expert_reflector",
            "load_adapter", "check_adapter"]
 
@@ -59,8 +61,9 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="episodes to play (default 10)")
     parser.add_argument("--num-envs", type=int, default=10, help="environments played side by side (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (default 0)")
-    parser.add_argument("--history-window", type=int, default=0,
-                        help="past (observation, action) pairs in the prompt (default 0, as RICOLConfig; give the training run's)")
+    parser.add_argument("--history-window", type=int, default=DEFAULT_HISTORY_WINDOW,
+                        help=f"past (observation, action) pairs in the prompt (default {DEFAULT_HISTORY_WINDOW}, as "
+                             "RICOLConfig; give the training run's)")
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of acting greedily")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
@@ -437,9 +440,10 @@ def check_adapter(adapter: str) -> None:
 
 def _check_eval_before_loading(args: argparse.Namespace, envs: list[str]) -> None:
     """``ricol-trl eval``'s flags checked before any weights load, each failing in one line:
-    every environment id (made once: an unknown id names its close matches), ``--model`` written
-    as a local path where no folder is, ``--adapter`` (:func:`check_adapter`), and last
-    ``--output-dir`` (writable; created when missing)."""
+    every environment id (made once: an unknown id names its close matches), ``--history-window``
+    (:func:`~ricol_trl.prompts.check_history_window`), ``--model`` written as a local path where no
+    folder is, ``--adapter`` (:func:`check_adapter`), and last ``--output-dir`` (writable; created
+    when missing)."""
     from .envs import make_env
     from .trainer.storage import check_writable
 
@@ -452,6 +456,10 @@ def _check_eval_before_loading(args: argparse.Namespace, envs: list[str]) -> Non
             raise SystemExit(f"ricol-trl eval: {error}") from None
         if hasattr(made, "close"):
             made.close()
+    try:
+        check_history_window(args.history_window)
+    except ValueError as error:
+        raise SystemExit(f"ricol-trl eval: --history-window: {error}") from None
     if args.policy != "random":
         _check_path_flag("eval", "--model", args.model, _MODEL_FIX)
         if args.adapter:
@@ -483,11 +491,13 @@ def run_eval(args: argparse.Namespace) -> dict:
     import torch
 
     from .models import load_model
-    from .rollout import GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts
+    from .prompts import WindowedPrompter
+    from .rollout import GenerationPolicy, RandomPolicy, RolloutSettings, ScoringPolicy, collect_rollouts
     from .trajectories import success_interval, summarize
 
     envs = [e.strip() for e in str(args.env).split(",") if e.strip()]
     _check_eval_before_loading(args, envs)
+    prompter = WindowedPrompter(args.history_window)
     started = time.perf_counter()
     if args.policy == "random":
         policy = RandomPolicy(seed=args.seed)
@@ -505,18 +515,11 @@ def run_eval(args: argparse.Namespace) -> dict:
                 precision=args.precision, batch_size=args.batch_size,
             )
     loaded = time.perf_counter()
-    dataset = collect_rollouts(
-        policy,
-        envs,
-        num_episodes=args.episodes,
-        num_envs=args.num_envs,
-        seed=args.seed,
-        history_window=args.history_window,
-        greedy=not args.sample,
-        max_episode_steps=args.max_episode_steps,
-        progress=not args.no_progress,
-        stop_on_repeat=not args.sample,   # a greedy cycle ends as it would at the step cap, only sooner
-    )
+    # stop_on_repeat: a greedy cycle ends as it would at the step cap, only sooner
+    settings = RolloutSettings(greedy=not args.sample, stop_on_repeat=not args.sample,
+                               max_episode_steps=args.max_episode_steps, progress=not args.no_progress)
+    dataset = collect_rollouts(policy, envs, num_episodes=args.episodes, num_envs=args.num_envs, seed=args.seed,
+                               prompter=prompter, settings=settings)
     finished = time.perf_counter()
     summary = summarize(dataset)
     summary.update(

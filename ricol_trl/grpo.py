@@ -8,12 +8,13 @@ is ``num_generations`` episodes from the same reset seed, so GRPO's group baseli
 episodes that started in the same state.
 
 The episodes are played by the same stepping loop as RICOL's rollouts and evaluations
-(:func:`~ricol_trl.rollout.run_rollouts`, with ``conversation=True``): the agent acts by
-action-set scoring (:class:`~ricol_trl.scoring.ActionScorer`, sampled at ``temperature``), as
-RICOL's policy does, and the tokens of each chosen action and their log-probs
+(:func:`~ricol_trl.rollout.run_rollouts`): the agent acts by action-set scoring
+(:class:`~ricol_trl.scoring.ActionScorer`, sampled at ``temperature``), as RICOL's policy does,
+and the tokens of each chosen action and their log-probs
 (:attr:`~ricol_trl.rollout.Decision.token_logprobs`) are what GRPO's importance ratio sees.
-Unlike RICOL's prompts (the last ``history_window`` steps) the prompt keeps the whole episode
-(:func:`~ricol_trl.prompts.build_conversation`), as multi-turn GRPO does; each live
+Unlike RICOL's prompts (:class:`~ricol_trl.prompts.WindowedPrompter`: the last ``history_window``
+steps) the prompt keeps the whole episode (:class:`~ricol_trl.prompts.ConversationPrompter`,
+:func:`~ricol_trl.prompts.build_conversation`), as multi-turn GRPO does; each live
 conversation's KV cache is kept, so a turn costs its new tokens only.
 
     from trl import GRPOConfig, GRPOTrainer
@@ -35,8 +36,8 @@ import datasets
 import torch
 
 from .envs import make_env
-from .prompts import build_conversation
-from .rollout import ScoringPolicy, run_rollouts
+from .prompts import ConversationPrompter, build_conversation
+from .rollout import RolloutSettings, ScoringPolicy, run_rollouts
 from .scoring import ActionScorer, encode_prompt
 
 __all__ = ["episode_prompts", "make_rollout_func", "play_conversations", "episode_return_reward"]
@@ -62,8 +63,9 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
                        num_envs: int = 8) -> list[dict[str, Any]]:
     """Play one episode per seed as one growing conversation, ``num_envs`` at a time.
 
-    The rollout is :func:`~ricol_trl.rollout.run_rollouts` with ``conversation=True`` (the prompt
-    of every step is :func:`~ricol_trl.prompts.build_conversation` of the episode so far); this
+    The rollout is :func:`~ricol_trl.rollout.run_rollouts` with a
+    :class:`~ricol_trl.prompts.ConversationPrompter` (the prompt of every step is
+    :func:`~ricol_trl.prompts.build_conversation` of the episode so far); this
     function lays each episode out as GRPO's one completion. The default scorer keeps each live
     conversation's KV cache (``prompt_cache_size=num_envs``) in buffers that grow in place
     (``conversation_cache="in_place"``), so a step runs only the tokens its last turn added (about
@@ -83,9 +85,10 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     scorer = scorer or ActionScorer(model, tokenizer, temperature=temperature, prompt_cache_size=num_envs)
+    settings = RolloutSettings(greedy=greedy, max_episode_steps=max_episode_steps, keep_decisions=True, progress=False)
     rollout = run_rollouts(ScoringPolicy(scorer, generator=generator), env_id, len(seeds), num_envs=num_envs,
-                           seeds=[int(s) for s in seeds], greedy=greedy, max_episode_steps=max_episode_steps,
-                           env_kwargs=env_kwargs, conversation=True, keep_decisions=True, progress=False)
+                           seeds=[int(s) for s in seeds], env_kwargs=env_kwargs, prompter=ConversationPrompter(),
+                           settings=settings)
     by_episode: dict[str, list[dict]] = {}
     for row in rollout.rows:
         by_episode.setdefault(row["episode_id"], []).append(row)

@@ -26,7 +26,7 @@ import datasets
 import torch
 
 from .reflectors import ReflectionCache, reflect_dataset
-from .ricl import add_advantages, score_with_feedback
+from .ricl import add_advantages, score_with_feedback, score_with_feedback_and_teacher
 from .scoring import ActionScorer
 from .targets import WEIGHTS_COLUMN, training_weights, zero_nonfinite
 from .trajectories import replace_columns
@@ -117,10 +117,12 @@ def _score_with_policy_critic(data, args, scorers, recorded_policy):
     # full_logits / topk_logits distil toward pi' over the vocabulary: kept from the scoring pass
     keep_teacher = args.loss_type == "self_distill" and args.distillation_mode != "sampled_token"
     reuse = recorded_policy and not token_level
+    if keep_teacher:
+        return score_with_feedback_and_teacher(data, scorers.critic, feedback_position=args.feedback_position,
+                                               progress=not args.disable_tqdm)
     scored = score_with_feedback(data, scorers.critic, feedback_position=args.feedback_position, token_level=token_level,
-                                 progress=not args.disable_tqdm, base_column="action_logprobs" if reuse else None,
-                                 teacher_logprobs=keep_teacher)
-    return scored if keep_teacher else (scored, None)
+                                 progress=not args.disable_tqdm, base_column="action_logprobs" if reuse else None)
+    return scored, None
 
 
 #: (estimator, in-context critic) -> the scoring step; estimators other than "ricl" score nothing

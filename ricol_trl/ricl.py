@@ -45,7 +45,7 @@ from .prompts import with_feedback
 from .scoring import ActionScorer, uniform_logprobs, unusable_scores
 from .trajectories import replace_columns
 
-__all__ = ["score_with_feedback", "add_advantages", "ESTIMATORS", "GIGPO_ANCHORS", "TEACHER_DTYPE"]
+__all__ = ["score_with_feedback", "score_with_feedback_and_teacher", "add_advantages", "ESTIMATORS", "GIGPO_ANCHORS", "TEACHER_DTYPE"]
 
 #: What identifies GiGPO's anchor states: the ``observation`` text (what the policy sees, GiGPO's
 #: own choice), or the true ``state`` (the ``env_state`` column without its step counter).
@@ -65,8 +65,7 @@ def score_with_feedback(
     chunk_size: int = 64,
     progress: bool = True,
     base_column: str | None = None,
-    teacher_logprobs: bool = False,
-) -> datasets.Dataset | tuple[datasets.Dataset, list[torch.Tensor]]:
+) -> datasets.Dataset:
     """Add pi and pi' log-probabilities (per action and per token) to ``dataset``.
 
     Args:
@@ -83,42 +82,50 @@ def score_with_feedback(
             (the rollout's ``action_logprobs`` when the policy has not changed since it acted:
             a third less scoring). Only with ``token_level=False`` (the token terms need the
             base logits); ``token_logprobs_base`` is then left empty.
-        teacher_logprobs: also return, per row, the taken action's per-token log-probs of pi' over
-            the whole vocabulary, ``[n_tokens, vocab]`` in :data:`TEACHER_DTYPE` (the
-            ``full_logits``/``top-k`` self-distillation teacher): ``log_softmax(mean_s log
-            p'_s)``, the normalised geometric mean over the feedback samples, an empty or unusable
-            sample counting as pi' = pi. The function then returns ``(dataset, teachers)``. Needs
-            ``token_level=True``; the logits are the ones the token terms use, so this costs no
-            forward, only the memory of the returned tensors.
 
     Scores holding NaN (a broken forward) never reach the advantages: a row whose log pi is
     unusable keeps a uniform pi and pi' = pi, an unusable pi' sample counts as no feedback, and
     the boolean column ``nonfinite_scores`` marks such rows (the trainer gives them zero weight).
+    :func:`score_with_feedback_and_teacher` also returns pi' over the vocabulary.
     """
+    return _score(dataset, scorer, feedback_column, feedback_position, token_level, chunk_size, progress,
+                  base_column, teacher=False)[0]
+
+
+def score_with_feedback_and_teacher(
+    dataset: datasets.Dataset,
+    scorer: ActionScorer,
+    feedback_column: str = "feedback",
+    feedback_position: str = "after_observation",
+    chunk_size: int = 64,
+    progress: bool = True,
+) -> tuple[datasets.Dataset, list[torch.Tensor]]:
+    """:func:`score_with_feedback` (token level) and, per row, the taken action's per-token
+    log-probs of pi' over the whole vocabulary, ``[n_tokens, vocab]`` in :data:`TEACHER_DTYPE`
+    (the ``full_logits``/``top-k`` self-distillation teacher): ``log_softmax(mean_s log p'_s)``,
+    the normalised geometric mean over the feedback samples, an empty or unusable sample counting
+    as pi' = pi. The logits are the ones the token terms use, so this costs no forward, only the
+    memory of the returned tensors."""
+    return _score(dataset, scorer, feedback_column, feedback_position, True, chunk_size, progress, None, teacher=True)
+
+
+def _score(dataset, scorer, feedback_column, feedback_position, token_level, chunk_size, progress, base_column,
+           teacher: bool) -> tuple[datasets.Dataset, list[torch.Tensor]]:
+    """Score every row's plain prompt and its prompts with feedback, chunk by chunk: the scored
+    dataset and, with ``teacher``, the vocabulary teachers (:func:`_row_scores` per row)."""
     if base_column is not None and token_level:
         raise ValueError("base_column needs token_level=False: the per-token terms need the base logits")
-    if teacher_logprobs and not token_level:
-        raise ValueError("teacher_logprobs needs token_level=True: the teacher's log-probs come from the token logits")
-    teachers: list[torch.Tensor] = []
     for column in ("prompt", "actions", "action_index", feedback_column):
         if column not in dataset.column_names:
             raise ValueError(f"score_with_feedback needs the column {column!r}; run the reflector first" if column == feedback_column else f"dataset has no column {column!r}")
-    prompts = dataset["prompt"]
-    action_sets = dataset["actions"]
-    taken = dataset["action_index"]
+    prompts, action_sets, taken = dataset["prompt"], dataset["actions"], dataset["action_index"]
     feedbacks = dataset[feedback_column]
     base_values = dataset[base_column] if base_column is not None else None
     if any(not actions for actions in action_sets):
         raise ValueError("score_with_feedback needs a finite action set on every row (free-text rows have none)")
-
-    columns: dict[str, list] = {name: [] for name in (
-        "logprobs_base", "logprobs_icl", "completion_ids", "token_logprobs_base", "token_delta", "token_log_z",
-        "nonfinite_scores")}
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(dataset), desc="scoring with feedback", unit="step")
+    columns: dict[str, list] = {name: [] for name in ROW_SCORE_COLUMNS}
+    teachers: list[torch.Tensor] = []
+    bar = _progress_bar(len(dataset), "scoring with feedback") if progress else None
     try:
         for start in range(0, len(dataset), chunk_size):
             rows = range(start, min(start + chunk_size, len(dataset)))
@@ -130,60 +137,78 @@ def score_with_feedback(
             else:
                 base = _recorded_scores(scorer, [base_values[i] for i in rows], [action_sets[i] for i in rows])
             items = [(j, s, text) for j, i in enumerate(rows) for s, text in enumerate(feedbacks[i]) if text]
-            icl = None
-            if items:
-                icl = scorer.score(
-                    [with_feedback(prompts[rows[j]], text, feedback_position) for j, _, text in items],
-                    [action_sets[rows[j]] for j, _, _ in items],
-                    return_logits=[keep[j] for j, _, _ in items] if token_level else False,
-                )
-            by_row: dict[int, list[tuple[int, int]]] = {}
+            icl = scorer.score(
+                [with_feedback(prompts[rows[j]], text, feedback_position) for j, _, text in items],
+                [action_sets[rows[j]] for j, _, _ in items],
+                return_logits=[keep[j] for j, _, _ in items] if token_level else False,
+            ) if items else None
+            samples_of: dict[int, list[tuple[int, int]]] = {}   # row of the chunk -> (sample, its score's index)
             for n, (j, s, _) in enumerate(items):
-                by_row.setdefault(j, []).append((s, n))
+                samples_of.setdefault(j, []).append((s, n))
             for j, i in enumerate(rows):
-                k = keep[j]
-                width = len(action_sets[i])
-                base_lp = base.logprobs[j, :width]
-                broken = unusable_scores(base_lp)
-                if broken:   # no usable log pi: the row keeps a uniform pi and pi' = pi (zero advantage)
-                    base_lp = uniform_logprobs(width)
-                samples = max(len(feedbacks[i]), 1)
-                icl_lp = [base_lp] * samples
-                n_tokens = len(base.completion_ids[j][k])
-                deltas = [torch.zeros(n_tokens)] * samples
-                log_zs = [torch.zeros(n_tokens)] * samples
-                teacher_logits = [base.token_logits[j][k]] * samples if teacher_logprobs else []
-                for s, n in by_row.get(j, []) if not broken else []:
-                    if unusable_scores(icl.logprobs[n, :width]):
-                        broken = True   # this sample's pi' is unusable: it counts as no feedback
-                        continue
-                    icl_lp[s] = icl.logprobs[n, :width]
-                    if token_level:
-                        _, delta, log_z = token_ricl_advantages(
-                            base.token_logits[j][k], icl.token_logits[n][k], torch.tensor(base.completion_ids[j][k])
-                        )
-                        if bool(torch.isfinite(delta).all()) and bool(torch.isfinite(log_z).all()):
-                            deltas[s], log_zs[s] = delta, log_z
-                            if teacher_logprobs:
-                                teacher_logits[s] = icl.token_logits[n][k]
-                        else:
-                            broken = True
-                if teacher_logprobs:
-                    teachers.append(_teacher_logprobs(teacher_logits))
-                columns["logprobs_base"].append(base_lp.tolist())
-                columns["logprobs_icl"].append([lp.tolist() for lp in icl_lp])
-                columns["completion_ids"].append(base.completion_ids[j][k])
-                columns["token_logprobs_base"].append(base.token_logprobs[j][k].tolist() if base.token_logprobs else [])
-                columns["token_delta"].append([d.tolist() for d in deltas] if token_level else [])
-                columns["token_log_z"].append([z.tolist() for z in log_zs] if token_level else [])
-                columns["nonfinite_scores"].append(broken)
+                values, row_teacher = _row_scores(base, icl, j, keep[j], len(action_sets[i]), max(len(feedbacks[i]), 1),
+                                                  samples_of.get(j, []), token_level, teacher)
+                for name, value in values.items():
+                    columns[name].append(value)
+                if teacher:
+                    teachers.append(row_teacher)
             if bar is not None:
                 bar.update(len(rows))
     finally:
         if bar is not None:
             bar.close()
-    dataset = replace_columns(dataset, columns)
-    return (dataset, teachers) if teacher_logprobs else dataset
+    return replace_columns(dataset, columns), teachers
+
+
+#: the columns :func:`score_with_feedback` adds (or replaces)
+ROW_SCORE_COLUMNS = ("logprobs_base", "logprobs_icl", "completion_ids", "token_logprobs_base", "token_delta",
+                     "token_log_z", "nonfinite_scores")
+
+
+def _row_scores(base, icl, j: int, k: int, width: int, samples: int, sample_scores: list[tuple[int, int]],
+                token_level: bool, teacher: bool) -> tuple[dict, torch.Tensor | None]:
+    """One row's :data:`ROW_SCORE_COLUMNS` values from its scores in the chunk: ``base`` (row
+    ``j``, taken action ``k``, ``width`` actions) and ``icl`` (its feedback samples, ``(sample,
+    index in icl)``), and its vocabulary teacher when ``teacher``. An unusable log pi keeps a
+    uniform pi and pi' = pi; an unusable pi' sample counts as no feedback; either marks the row."""
+    base_lp = base.logprobs[j, :width]
+    broken = unusable_scores(base_lp)
+    if broken:   # no usable log pi: the row keeps a uniform pi and pi' = pi (zero advantage)
+        base_lp = uniform_logprobs(width)
+    icl_lp = [base_lp] * samples
+    n_tokens = len(base.completion_ids[j][k])
+    deltas = [torch.zeros(n_tokens)] * samples
+    log_zs = [torch.zeros(n_tokens)] * samples
+    teacher_logits = [base.token_logits[j][k]] * samples if teacher else []
+    for s, n in sample_scores if not broken else []:
+        if unusable_scores(icl.logprobs[n, :width]):
+            broken = True   # this sample's pi' is unusable: it counts as no feedback
+            continue
+        icl_lp[s] = icl.logprobs[n, :width]
+        if token_level:
+            _, delta, log_z = token_ricl_advantages(base.token_logits[j][k], icl.token_logits[n][k],
+                                                     torch.tensor(base.completion_ids[j][k]))
+            if bool(torch.isfinite(delta).all()) and bool(torch.isfinite(log_z).all()):
+                deltas[s], log_zs[s] = delta, log_z
+                if teacher:
+                    teacher_logits[s] = icl.token_logits[n][k]
+            else:
+                broken = True
+    values = {
+        "logprobs_base": base_lp.tolist(), "logprobs_icl": [lp.tolist() for lp in icl_lp],
+        "completion_ids": base.completion_ids[j][k],
+        "token_logprobs_base": base.token_logprobs[j][k].tolist() if base.token_logprobs else [],
+        "token_delta": [d.tolist() for d in deltas] if token_level else [],
+        "token_log_z": [z.tolist() for z in log_zs] if token_level else [],
+        "nonfinite_scores": broken,
+    }
+    return values, (_teacher_logprobs(teacher_logits) if teacher else None)
+
+
+def _progress_bar(total: int, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step")
 
 
 def _teacher_logprobs(logits: Sequence[torch.Tensor]) -> torch.Tensor:

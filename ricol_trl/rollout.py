@@ -27,12 +27,12 @@ import datasets
 import torch
 
 from .envs import TimeLimit, as_text_env, make_env, parse_action, validate_action_set
-from .prompts import build_conversation, build_messages
+from .prompts import Prompter, WindowedPrompter
 from .scoring import ActionScorer, encode_left_padded, uniform_logprobs, unusable_scores
 from .trajectories import FEATURES, SCHEMA_VERSION, state_json
 
 __all__ = ["Decision", "ScoringPolicy", "GenerationPolicy", "run_rollouts", "collect_rollouts", "Rollout",
-           "DroppedEpisode", "RandomPolicy"]
+           "RolloutSettings", "DroppedEpisode", "RandomPolicy"]
 
 
 @dataclass
@@ -200,6 +200,61 @@ def _make(spec: EnvSpec, env_kwargs: dict[str, Any], copy: bool = False):
     return as_text_env(spec)
 
 
+@dataclass(frozen=True)
+class RolloutSettings:
+    """How :func:`run_rollouts` plays its episodes: everything besides the policy, the environments,
+    the episode count, the seeds and the prompt (the ``prompter``). Checked when made.
+
+    Args:
+        greedy (`bool`, defaults to `False`):
+            act greedily instead of sampling.
+        stop_on_repeat (`bool`, defaults to `False`):
+            greedy only: end an episode (truncated, unsuccessful) as soon as the environment's state
+            (``info["state"]`` without its step counter) and the prompt are both the same as at an
+            earlier step of it. A greedy policy then repeats the same cycle up to the step limit,
+            so the episode's success and return are what playing it out would give (up to exact
+            ties in the scores), at a fraction of the cost; its length counts the steps played.
+            Environments that report no state are played out.
+        max_episode_steps (`int`, *optional*):
+            hard cap (truncates) on top of the environment's own limit.
+        gamma (`float`, defaults to `1.0`):
+            discount of the ``return_to_go`` column, in [0, 1].
+        max_env_failures (`int`, defaults to `10`):
+            an environment that raises in ``reset`` or ``step`` loses that episode (its rows are
+            dropped, a warning says why, the next episode takes its slot; it is in
+            :attr:`Rollout.dropped`); more than this many failures stop the rollout with a
+            ``RuntimeError`` naming the last one.
+        keep_decisions (`bool`, defaults to `False`):
+            return every finished episode's :class:`Decision` objects in :attr:`Rollout.decisions`
+            (their tokens and token log-probabilities, for a token-level update).
+        episode_id_prefix (`str`, defaults to `""`):
+            prepended to the zero-padded episode index to form ``episode_id``.
+        progress (`bool`, defaults to `True`):
+            show a tqdm progress bar over episodes.
+    """
+
+    greedy: bool = False
+    stop_on_repeat: bool = False
+    max_episode_steps: int | None = None
+    gamma: float = 1.0
+    max_env_failures: int = 10
+    keep_decisions: bool = False
+    episode_id_prefix: str = ""
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.stop_on_repeat and not self.greedy:
+            raise ValueError("stop_on_repeat needs greedy=True: a sampling policy can leave a repeated state")
+        if self.max_episode_steps is not None and not self.max_episode_steps >= 1:
+            raise ValueError(f"max_episode_steps must be None (the environment's own limit) or >= 1, "
+                             f"got {self.max_episode_steps!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1] (1: undiscounted returns), got {self.gamma!r}")
+        if not self.max_env_failures >= 0:
+            raise ValueError(f"max_env_failures must be >= 0 (0: the first failure stops the rollout), "
+                             f"got {self.max_env_failures!r}")
+
+
 @dataclass
 class _Slot:
     env: Any
@@ -227,8 +282,8 @@ class Rollout:
     """What :func:`run_rollouts` produced: the rows (one per step, :mod:`ricol_trl.trajectories`'s
     schema), the episodes dropped because their environment raised (each replaced by one on a
     spare seed), how many decisions were taken uniformly because the policy's scores held NaN
-    (:attr:`Decision.fallback`), and with ``keep_decisions=True`` every finished episode's
-    decisions in step order, by ``episode_id``."""
+    (:attr:`Decision.fallback`), and with ``RolloutSettings(keep_decisions=True)`` every finished
+    episode's decisions in step order, by ``episode_id``."""
 
     rows: datasets.Dataset
     dropped: list[DroppedEpisode]
@@ -240,12 +295,10 @@ class _Episodes:
     """The bookkeeping of one :func:`run_rollouts` call: which episode each environment slot
     plays, its rows so far, and the episodes finished, dropped and still to start."""
 
-    def __init__(self, specs, env_kwargs, num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar,
-                 max_episode_steps=None):
-        self.specs, self.env_kwargs, self.gamma = specs, env_kwargs, gamma
-        self.max_episode_steps = max_episode_steps
+    def __init__(self, specs, env_kwargs, num_episodes, seed, seeds, settings: RolloutSettings, on_episode_end, bar):
+        self.specs, self.env_kwargs, self.settings = specs, env_kwargs, settings
         self.num_episodes, self.seed, self.seeds = num_episodes, seed, seeds
-        self.max_env_failures, self.on_episode_end, self.bar = max_env_failures, on_episode_end, bar
+        self.on_episode_end, self.bar = on_episode_end, bar
         # one environment object per (slot, spec kind); reusing them across episodes avoids rebuilding
         self.pool: dict[tuple[int, int], Any] = {}
         # pool entries that are an instance the caller gave (not built, not copied): the caller's to close
@@ -275,15 +328,16 @@ class _Episodes:
                 broken.close()
             except Exception:
                 pass
-        if len(self.dropped) > self.max_env_failures:
+        if len(self.dropped) > self.settings.max_env_failures:
             raise RuntimeError(f"{len(self.dropped)} environment failures (more than max_env_failures="
-                               f"{self.max_env_failures}); last: {self.dropped[-1].error}") from error
+                               f"{self.settings.max_env_failures}); last: {self.dropped[-1].error}") from error
         self.extra_seeds.append(self.spare_seed)       # a replacement episode keeps the quota
         self.spare_seed += 1
         self.quota += 1
 
     def start(self, slot_index: int) -> _Slot | None:
         """Reset the slot's environment for the next episode (``None`` when all have started)."""
+        max_episode_steps = self.settings.max_episode_steps
         while self.next_episode < self.quota:
             episode = self.next_episode
             self.next_episode += 1
@@ -300,7 +354,7 @@ class _Episodes:
                 env = _make(spec, self.env_kwargs, copy=shared)
                 if not shared and not isinstance(spec, str) and not _is_factory(spec):
                     self.borrowed.add(key)
-                self.pool[key] = TimeLimit(env, self.max_episode_steps) if self.max_episode_steps is not None else env
+                self.pool[key] = TimeLimit(env, max_episode_steps) if max_episode_steps is not None else env
             env = self.pool[key]
             try:
                 observation, info = env.reset(seed=episode_seed)
@@ -315,12 +369,78 @@ class _Episodes:
             return _Slot(env=env, episode=episode, seed=episode_seed, observation=observation, state=info.get("state"))
         return None
 
+    def prompt_live(self, prompter: Prompter) -> tuple[list[int], list[list[dict]], list[list[str]]]:
+        """The live slots' indices, prompts and action sets for this step. Under ``stop_on_repeat``
+        a slot whose state and prompt repeat an earlier step of its episode ends it instead (a
+        greedy cycle: the rest of the episode would repeat it)."""
+        live, prompts, action_sets = [], [], []
+        for i, slot in enumerate(self.slots):
+            if slot is None:
+                continue
+            prompt = prompter.prompt(slot.env, slot.observation, slot.history, len(slot.rows))
+            if self.settings.stop_on_repeat and isinstance(slot.state, dict):
+                key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt))
+                if key in slot.seen:
+                    slot.rows[-1]["truncated"] = True
+                    self.end(i, success=False)
+                    continue
+                slot.seen.add(key)
+            live.append(i)
+            prompts.append(prompt)
+            action_sets.append(list(slot.env.actions or []))
+        return live, prompts, action_sets
+
+    def play(self, slot_index: int, prompt: list[dict], action_set: list[str], decision: Decision) -> None:
+        """Step the slot's environment with ``decision`` and record the row; an environment that
+        raises loses its episode (:meth:`fail`), a finished episode ends (:meth:`end`)."""
+        slot = self.slots[slot_index]
+        text = decision.text
+        try:
+            next_observation, reward, terminated, truncated, info = slot.env.step(text)
+        except Exception as error:
+            self.fail(slot_index, slot.episode, slot.seed, error)
+            self.slots[slot_index] = self.start(slot_index)
+            return
+        played = info.get("action_played", text)
+        slot.rows.append(
+            {
+                "schema_version": SCHEMA_VERSION,
+                "episode_id": f"{self.settings.episode_id_prefix}{slot.episode:06d}",
+                "env_id": str(getattr(slot.env, "env_id", type(slot.env).__name__)),
+                "seed": -1 if slot.seed is None else slot.seed,
+                "step": len(slot.rows),
+                "mission": slot.env.mission,
+                "observation": slot.observation,
+                "next_observation": next_observation,
+                "prompt": prompt,
+                "actions": action_set,
+                "action": text,
+                "action_index": decision.index,
+                "action_played": played,
+                "valid_action": bool(info.get("valid_action", decision.index >= 0)),
+                "action_logprobs": decision.logprobs,
+                "reward": float(reward),
+                "return_to_go": 0.0,
+                "terminated": bool(terminated),
+                "truncated": bool(truncated and not terminated),
+                "episode_success": False,
+                "env_state": state_json(slot.state),
+            }
+        )
+        if self.settings.keep_decisions:
+            slot.decisions.append(decision)
+        slot.history.append((slot.observation, played))
+        slot.observation = next_observation
+        slot.state = info.get("state")
+        if terminated or truncated:
+            self.end(slot_index, success=bool(info.get("success", reward > 0 and terminated)))
+
     def end(self, slot_index: int, success: bool) -> None:
         """Fill in the returns of a finished episode, hand its rows over, start the next one."""
         slot = self.slots[slot_index]
         ret = 0.0
         for row in reversed(slot.rows):
-            ret = row["reward"] + self.gamma * ret
+            ret = row["reward"] + self.settings.gamma * ret
             row["return_to_go"] = ret
             row["episode_success"] = success
         if self.on_episode_end is not None:
@@ -343,27 +463,30 @@ class _Episodes:
                 close()
 
 
-def run_rollouts(
-    policy,
-    envs: EnvSpec | Sequence[EnvSpec],
-    num_episodes: int,
-    num_envs: int = 8,
-    seed: int = 0,
-    seeds: Sequence[int] | None = None,
-    history_window: int = 2,
-    greedy: bool = False,
-    gamma: float = 1.0,
-    max_episode_steps: int | None = None,
-    episode_id_prefix: str = "",
-    env_kwargs: dict[str, Any] | None = None,
-    feedback_fn: Callable[[dict], str | None] | None = None,
-    progress: bool = True,
-    on_episode_end: Callable[[list[dict]], None] | None = None,
-    max_env_failures: int = 10,
-    stop_on_repeat: bool = False,
-    conversation: bool = False,
-    keep_decisions: bool = False,
-) -> Rollout:
+def _checked_specs(envs, num_episodes: int, num_envs: int, seeds, prompter, settings) -> list:
+    """The environment specs of a :func:`run_rollouts` call, its arguments checked first."""
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if seeds is not None and len(seeds) != num_episodes:
+        raise ValueError(f"{len(seeds)} seeds given for {num_episodes} episodes")
+    if not callable(getattr(prompter, "prompt", None)):
+        raise TypeError(f"prompter must have a prompt(env, observation, history, step) method, such as "
+                        f"WindowedPrompter(history_window=2) or ConversationPrompter(); got {type(prompter).__name__}")
+    if not isinstance(settings, RolloutSettings):
+        raise TypeError(f"settings must be a RolloutSettings (e.g. RolloutSettings(greedy=True)), "
+                        f"got {type(settings).__name__}")
+    specs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
+    if not specs:
+        raise ValueError("no environments given")
+    return specs
+
+
+def run_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, *, num_envs: int = 8, seed: int = 0,
+                 seeds: Sequence[int] | None = None, env_kwargs: dict[str, Any] | None = None,
+                 prompter: Prompter | None = None, settings: RolloutSettings | None = None,
+                 on_episode_end: Callable[[list[dict]], None] | None = None) -> Rollout:
     """Play ``num_episodes`` episodes; return their rows and what was lost on the way.
 
     Args:
@@ -377,151 +500,59 @@ def run_rollouts(
             ``GRPOTrainer(environment_factory=...)`` is wrapped in
             :class:`~ricol_trl.envs.TRLEnvironmentAdapter` (:func:`~ricol_trl.envs.as_text_env`).
         num_episodes: how many episodes to complete (> 0).
-        num_envs: environments live at once (each step scores all of them in one batch).
+        num_envs: environments live at once (each step acts for all of them in one batched call).
         seed: episode i is reset with seed ``seed + i`` (unless ``seeds`` is given).
         seeds: explicit reset seed per episode (length ``num_episodes``).
-        history_window: past (observation, action) pairs shown in the prompt (default 2).
-        greedy: act greedily instead of sampling.
-        gamma: discount of the ``return_to_go`` column (default 1.0).
-        max_episode_steps: optional hard cap (truncates) on top of the environment's own limit.
-        episode_id_prefix: prepended to the zero-padded episode index to form ``episode_id``.
         env_kwargs: keyword arguments for environments given by id.
-        feedback_fn: optional ``feedback_fn(context) -> text | None`` inserted in the prompt while
-            acting (an in-context-updated policy, e.g. for evaluating pi' online); ``context`` has
-            ``env``, ``observation``, ``history``, ``step``.
-        progress: show a tqdm progress bar over episodes.
+        prompter: what the policy sees at every step (:class:`~ricol_trl.prompts.Prompter`);
+            default ``WindowedPrompter()``: the current observation only
+            (:data:`~ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).
+            :class:`~ricol_trl.prompts.ConversationPrompter` prompts with the whole episode.
+        settings: how the episodes are played (:class:`RolloutSettings`; default ``RolloutSettings()``:
+            sampled, played to the environment's own limit, with a progress bar).
         on_episode_end: called with an episode's rows when it finishes (e.g. to stream to disk).
-        max_env_failures: an environment that raises in ``reset`` or ``step`` loses that episode
-            (its rows are dropped, a warning says why, the next episode takes its slot; it is in
-            :attr:`Rollout.dropped`); more than this many failures stop the rollout with a
-            ``RuntimeError`` naming the last one.
-        stop_on_repeat: greedy only: end an episode (truncated, unsuccessful) as soon as the
-            environment's state (``info["state"]`` without its step counter) and the prompt are
-            both the same as at an earlier step of it. A greedy policy then repeats the same
-            cycle up to the step limit, so the episode's success and return are what playing
-            it out would give (up to exact ties in the scores), at a fraction of the cost; its
-            length counts the steps played. Environments that report no state are played out.
-        conversation: prompt every step with the whole episode so far as one chat
-            (:func:`~ricol_trl.prompts.build_conversation`, multi-turn GRPO's policy) instead of
-            the last ``history_window`` steps; no ``feedback_fn``.
-        keep_decisions: return every finished episode's :class:`Decision` objects in
-            :attr:`Rollout.decisions` (their tokens and token log-probabilities, for a
-            token-level update).
     """
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if history_window < 0:
-        raise ValueError(f"history_window must be >= 0, got {history_window}")
-    if stop_on_repeat and not greedy:
-        raise ValueError("stop_on_repeat needs greedy=True: a sampling policy can leave a repeated state")
-    if conversation and feedback_fn is not None:
-        raise ValueError("conversation=True prompts with the whole episode: it takes no feedback_fn")
-    if seeds is not None and len(seeds) != num_episodes:
-        raise ValueError(f"{len(seeds)} seeds given for {num_episodes} episodes")
-    specs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
-    if not specs:
-        raise ValueError("no environments given")
+    prompter = WindowedPrompter() if prompter is None else prompter
+    settings = RolloutSettings() if settings is None else settings
+    specs = _checked_specs(envs, num_episodes, num_envs, seeds, prompter, settings)
     bar = None
-    if progress:
+    if settings.progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_episodes, desc="episodes", unit="ep")
-    book = _Episodes(specs, dict(env_kwargs or {}), num_episodes, seed, seeds, gamma, max_env_failures, on_episode_end, bar,
-                     max_episode_steps)
+    book = _Episodes(specs, dict(env_kwargs or {}), num_episodes, seed, seeds, settings, on_episode_end, bar)
     total_steps = fallbacks = 0
     try:
         for i in range(min(num_envs, num_episodes)):
             book.slots.append(book.start(i))
         while any(slot is not None for slot in book.slots):
-            live, prompts, action_sets = [], [], []
-            for i, slot in enumerate(book.slots):
-                if slot is None:
-                    continue
-                feedback = None
-                if feedback_fn is not None:
-                    feedback = feedback_fn(
-                        {"env": slot.env, "observation": slot.observation, "history": slot.history, "step": len(slot.rows)}
-                    )
-                if conversation:
-                    prompt = build_conversation(slot.env.instruction, slot.observation, slot.history)
-                else:
-                    prompt = build_messages(slot.env.instruction, slot.observation, slot.history, history_window,
-                                            feedback=feedback)
-                if stop_on_repeat and isinstance(slot.state, dict):
-                    key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt))
-                    if key in slot.seen:   # a greedy cycle: the rest of the episode repeats it
-                        slot.rows[-1]["truncated"] = True
-                        book.end(i, success=False)
-                        continue
-                    slot.seen.add(key)
-                live.append(i)
-                prompts.append(prompt)
-                action_sets.append(list(slot.env.actions or []))
+            live, prompts, action_sets = book.prompt_live(prompter)
             if not live:
                 continue
-            decisions = policy.act(prompts, action_sets, greedy=greedy)
+            decisions = policy.act(prompts, action_sets, greedy=settings.greedy)
             total_steps += len(live)
             if bar is not None:
                 # episodes finish all at once when they run to the step limit: show steps too
                 bar.set_postfix(steps=total_steps, live=len(live), refresh=False)
                 bar.refresh()
             for i, prompt, action_set, decision in zip(live, prompts, action_sets, decisions):
-                slot = book.slots[i]
                 fallbacks += int(getattr(decision, "fallback", False))
-                text = decision.text
-                try:
-                    next_observation, reward, terminated, truncated, info = slot.env.step(text)
-                except Exception as error:
-                    book.fail(i, slot.episode, slot.seed, error)
-                    book.slots[i] = book.start(i)
-                    continue
-                step = len(slot.rows)
-                played = info.get("action_played", text)
-                slot.rows.append(
-                    {
-                        "schema_version": SCHEMA_VERSION,
-                        "episode_id": f"{episode_id_prefix}{slot.episode:06d}",
-                        "env_id": str(getattr(slot.env, "env_id", type(slot.env).__name__)),
-                        "seed": -1 if slot.seed is None else slot.seed,
-                        "step": step,
-                        "mission": slot.env.mission,
-                        "observation": slot.observation,
-                        "next_observation": next_observation,
-                        "prompt": prompt,
-                        "actions": action_set,
-                        "action": text,
-                        "action_index": decision.index,
-                        "action_played": played,
-                        "valid_action": bool(info.get("valid_action", decision.index >= 0)),
-                        "action_logprobs": decision.logprobs,
-                        "reward": float(reward),
-                        "return_to_go": 0.0,
-                        "terminated": bool(terminated),
-                        "truncated": bool(truncated and not terminated),
-                        "episode_success": False,
-                        "env_state": state_json(slot.state),
-                    }
-                )
-                if keep_decisions:
-                    slot.decisions.append(decision)
-                slot.history.append((slot.observation, played))
-                slot.observation = next_observation
-                slot.state = info.get("state")
-                if terminated or truncated:
-                    book.end(i, success=bool(info.get("success", reward > 0 and terminated)))
+                book.play(i, prompt, action_set, decision)
     finally:
         if bar is not None:
             bar.close()
         book.close()
     book.rows.sort(key=lambda row: (row["episode_id"], row["step"]))
     return Rollout(datasets.Dataset.from_list(book.rows, features=FEATURES), book.dropped, fallbacks,
-                   book.decisions if keep_decisions else {})
+                   book.decisions if settings.keep_decisions else {})
 
 
-def collect_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, **kwargs) -> datasets.Dataset:
+def collect_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, *, num_envs: int = 8,
+                     seed: int = 0, seeds: Sequence[int] | None = None, env_kwargs: dict[str, Any] | None = None,
+                     prompter: Prompter | None = None, settings: RolloutSettings | None = None,
+                     on_episode_end: Callable[[list[dict]], None] | None = None) -> datasets.Dataset:
     """Play ``num_episodes`` episodes and return one dataset row per step: the rows of
     :func:`run_rollouts` (same arguments), for when the dropped episodes and fallbacks are not
     needed."""
-    return run_rollouts(policy, envs, num_episodes, **kwargs).rows
+    return run_rollouts(policy, envs, num_episodes, num_envs=num_envs, seed=seed, seeds=seeds, env_kwargs=env_kwargs,
+                        prompter=prompter, settings=settings, on_episode_end=on_episode_end).rows

@@ -996,7 +996,7 @@ class ActionScorer:
             self._prefix_cache.popitem(last=False)
         return common, layers
 
-    _expanded_cache = staticmethod(expanded_cache)   # the name benchmarks/scoring_benchmark.py uses
+    _expanded_cache = staticmethod(expanded_cache)   # the name benchmarks/cost/scoring_benchmark.py uses
 
     def _kept_prompt(self, ids: list[int], version: tuple) -> tuple[int, list | object | None, tuple | None]:
         """The longest kept prompt of weights ``version`` that ``ids`` starts with: ``(tokens it

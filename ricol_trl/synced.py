@@ -160,10 +160,14 @@ class SyncedPhases:
         phases, never inside one."""
         return SyncedForwards(self.model, self.padding_input) if self.on else contextlib.nullcontext()
 
-    def zero_loss(self, model: torch.nn.Module) -> torch.Tensor:
+    def zero_loss(self, model: torch.nn.Module, instead_of: torch.Tensor | None = None) -> torch.Tensor:
         """A loss of 0 with a graph to every trainable parameter of ``model`` (the model as the
-        Trainer wraps it); synchronised, through one forward of it, since the backward of every
-        process must follow as many forwards with gradients as the others'."""
+        Trainer wraps it), for a process with nothing to train or ``instead_of`` a non-finite loss.
+        Synchronised, it runs through one forward -- the one ``instead_of`` came from, or one of
+        the padding token -- since the backward of every process must follow as many forwards
+        with gradients as the others'."""
+        if self.on and instead_of is not None:
+            return instead_of.nan_to_num(0.0, 0.0, 0.0) * 0.0
         if self.on:
             device = next(self.model.parameters()).device
             return model(input_ids=self.padding_input.to(device)).logits.sum() * 0.0

@@ -38,7 +38,8 @@ def main(out: Path, sync: bool) -> None:
 
     from ricol_trl.losses import packed_action_logprobs, target_loss
     from ricol_trl.models import make_tiny_model
-    from ricol_trl.rollout import ScoringPolicy, run_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+    from ricol_trl.rollout import RolloutSettings, ScoringPolicy, run_rollouts
     from ricol_trl.scoring import ActionScorer
     from ricol_trl.synced import SyncedForwards, is_sharded
 
@@ -68,13 +69,14 @@ def main(out: Path, sync: bool) -> None:
 
     # rollout
     episodes, cap = (1, 3) if rank == 0 else (3, 8)
+    prompter, settings = WindowedPrompter(history_window=2), RolloutSettings(greedy=True, max_episode_steps=cap, progress=False)
     with phase("rollout") as counted:
         rows = run_rollouts(ScoringPolicy(ActionScorer(model, tokenizer)), "keydoor", num_episodes=episodes,
-                            num_envs=2, seeds=list(range(100 * rank, 100 * rank + episodes)), greedy=True,
-                            max_episode_steps=cap, progress=False).rows
+                            num_envs=2, seeds=list(range(100 * rank, 100 * rank + episodes)), prompter=prompter,
+                            settings=settings).rows
     expected = run_rollouts(ScoringPolicy(ActionScorer(alone, tokenizer)), "keydoor", num_episodes=episodes,
-                            num_envs=2, seeds=list(range(100 * rank, 100 * rank + episodes)), greedy=True,
-                            max_episode_steps=cap, progress=False).rows
+                            num_envs=2, seeds=list(range(100 * rank, 100 * rank + episodes)), prompter=prompter,
+                            settings=settings).rows
     report["rollout"] = {"forwards": counted.forwards, "padding": counted.padding, "steps": len(rows),
                          "same_actions": rows["action"] == expected["action"],
                          "max_logprob_gap": max(abs(a - b) for x, y in zip(rows["action_logprobs"], expected["action_logprobs"])

@@ -198,3 +198,37 @@ def test_order_enforcing_and_time_limit_wrap_any_text_env():
     assert [limited.step("go right")[3] for _ in range(3)] == [False, False, True]
     with pytest.raises(ValueError, match="max_episode_steps"):
         TimeLimit(KeyDoorEnv(), 0)
+
+
+def test_step_cap_reads_the_environments_own_cap():
+    from ricol_trl.envs import step_cap
+    from ricol_trl.envs.babyai import MAX_STEPS
+    from ricol_trl.envs.keydoor import KeyDoorEnv
+
+    assert step_cap("babyai/goto") == 64 and step_cap("babyai/pickup") == 64 and step_cap("babyai/open") == 128
+    assert all(step_cap(f"babyai/{task}") == cap for task, cap in MAX_STEPS.items())
+    assert step_cap("keydoor") == 21 and step_cap("keydoor", length=5) == 15 and step_cap("keydoor", max_steps=9) == 9
+    assert step_cap("babaisai/goto_win") == 100
+    with pytest.raises(ValueError, match=r"unknown environment id 'babyai/gotoo'.*Did you mean: babyai/goto"):
+        step_cap("babyai/gotoo")
+    # an instance (or a factory) is read, not built: its max_steps, or None without one
+    assert step_cap(KeyDoorEnv(max_steps=6)) == 6 and step_cap(make_env("keydoor", length=4)) == 12
+    assert step_cap(lake()) is None and step_cap(KeyDoorEnv) is None
+
+    closed = []
+
+    class Closing(KeyDoorEnv):
+        def close(self):
+            closed.append(self.max_steps)
+
+    register_env("test/capped", lambda **kw: Closing(**kw))
+    assert step_cap("test/capped", max_steps=7) == 7 and closed == [7]   # an id's environment is built, read, closed
+    assert step_cap(Closing(max_steps=8)) == 8 and closed == [7]         # an instance given is left open
+
+    class Factory:   # a factory with its cap as a class attribute
+        max_steps = 30
+
+        def __call__(self, **kwargs):
+            raise AssertionError("step_cap builds nothing from a factory")
+
+    assert step_cap(Factory) == 30 and step_cap(Factory()) == 30

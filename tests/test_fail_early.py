@@ -180,6 +180,12 @@ def test_eval_missing_adapter_path_before_loading(tmp_path, loads):
     assert loads == []
 
 
+def test_eval_negative_history_window_before_loading(tmp_path, loads):
+    with pytest.raises(SystemExit, match=r"^ricol-trl eval: --history-window: history_window must be an integer >= 0, got -1$"):
+        main(eval_argv(tmp_path, "--history-window", "-1"))
+    assert loads == []
+
+
 def test_eval_unwritable_output_dir_before_loading(tmp_path, loads):
     with pytest.raises(SystemExit, match=r"^ricol-trl eval: --output-dir '.*file/out' is not writable"):
         main(eval_argv(tmp_path, "--output-dir", unwritable(tmp_path)))

@@ -1,4 +1,4 @@
-"""Smoke tests of benchmarks/goto_eval.py and benchmarks/goto_learning.py with a tiny model."""
+"""Smoke tests of benchmarks/learning/goto_eval.py and benchmarks/learning/learning_curves.py with a tiny model."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from benchmark_loader import load_benchmark
 
 def test_goto_eval_reports_greedy_and_sampled_success_with_intervals(tmp_path):
     out = tmp_path / "eval.json"
-    results = load_benchmark("goto_eval").main(["none", "--model", "tiny", "--episodes", "2", "--output", str(out)])
+    results = load_benchmark("learning/goto_eval").main(["none", "--model", "tiny", "--episodes", "2", "--output", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(results))
     for mode in ("greedy", "sampled"):
         low, high = results[mode]["interval"]
@@ -19,7 +19,7 @@ def test_goto_eval_reports_greedy_and_sampled_success_with_intervals(tmp_path):
 
 
 def smoke_argv(tmp_path, methods: str, episodes: int = 2, agreement_states: int = 4) -> list[str]:
-    """goto_learning's arguments for a one-iteration run of a tiny model."""
+    """learning_curves' arguments for a one-iteration run of a tiny model."""
     return ["--model", "tiny", "--iterations", "1", "--episodes", str(episodes), "--eval-episodes", "2",
             "--eval-every", "1", "--seeds", "0", "--methods", methods, "--agreement-states", str(agreement_states),
             "--max-steps", "4", "--workdir", str(tmp_path / "work"), "--output", str(tmp_path / "goto.json")]
@@ -27,7 +27,7 @@ def smoke_argv(tmp_path, methods: str, episodes: int = 2, agreement_states: int 
 
 @pytest.mark.slow
 def test_goto_learning_runs_resumes_and_reports(tmp_path):
-    bench = load_benchmark("goto_learning")
+    bench = load_benchmark("learning/learning_curves")
     argv = smoke_argv(tmp_path, "ricol,expert")
     summary = bench.main(argv)
     assert set(summary["methods"]) == {"ricol", "expert"}
@@ -50,7 +50,7 @@ def test_goto_learning_runs_resumes_and_reports(tmp_path):
 
 @pytest.mark.slow
 def test_goto_learning_trains_on_another_environment(tmp_path):
-    bench = load_benchmark("goto_learning")
+    bench = load_benchmark("learning/learning_curves")
     summary = bench.main(["--model", "tiny", "--env", "keydoor", "--env-kwargs", '{"start": "random", "length": 5}',
                           "--iterations", "1", "--episodes", "2", "--eval-episodes", "2", "--seeds", "0",
                           "--methods", "expert", "--agreement-states", "0", "--max-steps", "4",
@@ -71,7 +71,7 @@ def test_goto_learning_trains_on_another_environment(tmp_path):
 def test_goto_learning_compares_gigpo_and_self_distillation_under_the_same_budget(tmp_path):
     from ricol_trl import RICOLConfig
 
-    bench = load_benchmark("goto_learning")
+    bench = load_benchmark("learning/learning_curves")
     assert bench.METHODS["gigpo"]["advantage_estimator"] == "gigpo"
     assert bench.METHODS["self_distill"]["loss_type"] == "self_distill" and "self_distill" in bench.REFLECTED
     defaults = bench.parse_args([])
@@ -82,7 +82,7 @@ def test_goto_learning_compares_gigpo_and_self_distillation_under_the_same_budge
 
 @pytest.mark.slow
 def test_goto_learning_runs_gigpo_and_self_distillation(tmp_path):
-    bench = load_benchmark("goto_learning")
+    bench = load_benchmark("learning/learning_curves")
     summary = bench.main(smoke_argv(tmp_path, "gigpo,self_distill", episodes=4, agreement_states=0))
     assert set(summary["methods"]) == {"gigpo", "self_distill"}
     for row in summary["methods"].values():
@@ -91,7 +91,7 @@ def test_goto_learning_runs_gigpo_and_self_distillation(tmp_path):
 
 @pytest.mark.slow
 def test_goto_learning_runs_the_grpo_baseline_with_its_evaluation(tmp_path):
-    bench = load_benchmark("goto_learning")
+    bench = load_benchmark("learning/learning_curves")
     summary = bench.main(smoke_argv(tmp_path, "grpo", episodes=4, agreement_states=0))
     run = summary["runs"][0]
     # its own starting point (the conversation policy), then after the iteration
@@ -109,7 +109,7 @@ def test_goto_learning_runs_the_grpo_baseline_with_its_evaluation(tmp_path):
 @pytest.mark.slow
 def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp_path):
     out = tmp_path / "cost.json"
-    result = load_benchmark("iteration_cost").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
+    result = load_benchmark("cost/iteration_cost").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
                                                     "--repeats", "1", "--output", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     (round_,) = result["rounds"]
@@ -121,7 +121,7 @@ def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp
 
 @pytest.mark.slow
 def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
-    bench = load_benchmark("update_sweep")
+    bench = load_benchmark("learning/update_sweep")
     argv = ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--agreement-states", "4",
             "--workdir", str(tmp_path / "work"), "--output", str(tmp_path / "sweep.json"),
             "--points", "base,learning_rate=0.05,lora_r=4"]
@@ -145,7 +145,7 @@ def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_precision_effect_compares_every_precision_on_the_same_states(tmp_path):
     out = tmp_path / "precision.json"
-    result = load_benchmark("precision_effect").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
+    result = load_benchmark("signal/precision_effect").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
                                                       "--output", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["states"] >= 2 and result["judged_states"] >= 1
@@ -158,7 +158,7 @@ def test_precision_effect_compares_every_precision_on_the_same_states(tmp_path):
 
 @pytest.mark.slow
 def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
-    bench = load_benchmark("fresh_block")
+    bench = load_benchmark("learning/fresh_block")
     argv = ["--model", "tiny", "--seeds", "3", "--episodes", "2", "--conditions", "bf16", "--workdir", str(tmp_path / "w"),
             "--output", str(tmp_path / "report.json")]
     argv += [f"--train-arg={flag}" for flag in ("--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2",
@@ -179,7 +179,7 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
 
 def test_babyai_solution_lengths_measures_every_task_against_both_caps(tmp_path):
     out = tmp_path / "lengths.json"
-    report = load_benchmark("babyai_solution_lengths").main(["--episodes", "3", "--output", str(out)])
+    report = load_benchmark("signal/babyai_solution_lengths").main(["--episodes", "3", "--output", str(out)])
     assert json.loads(out.read_text()) == report
     assert set(report["tasks"]) == {"goto", "pickup", "open", "putnext", "pick_up_seq_go_to"}
     for row in report["tasks"].values():

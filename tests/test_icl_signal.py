@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/icl_signal.py: the whole pipeline with a tiny model and tiny sizes."""
+"""Smoke test of benchmarks/signal/icl_signal.py: the whole pipeline with a tiny model and tiny sizes."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def _in_unit(x: float) -> bool:
 
 
 def test_icl_signal_smoke(tmp_path, capsys):
-    bench = load_benchmark("icl_signal")
+    bench = load_benchmark("signal/icl_signal")
     output = tmp_path / "icl_signal.json"
     results = bench.main([
         "--model", "tiny", "--states", "4", "--grid-states", "2", "--histories", "0,2",
@@ -85,7 +85,7 @@ def test_icl_signal_smoke(tmp_path, capsys):
 
 
 def test_intervals():
-    bench = load_benchmark("icl_signal")
+    bench = load_benchmark("signal/icl_signal")
     w = bench.wilson(0, 10)
     assert w["rate"] == 0.0 and w["low"] == 0.0 and 0.25 < w["high"] < 0.35  # Wilson: 0.278
     w = bench.wilson(5, 10)

@@ -9,7 +9,8 @@ from peft import get_peft_model
 from ricol_trl.iteration import ESTIMATION, FEEDBACK_COLUMN, SCORING, Iteration, Scorers, build_iteration
 from ricol_trl.models import make_tiny_model
 from ricol_trl.reflectors import BabyAIHindsightReflector, NoisyReflector, make_reflector
-from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RolloutSettings, ScoringPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 from ricol_trl.advantages import ESTIMATORS
 
@@ -27,7 +28,8 @@ def played():
                 p.normal_(0.0, 0.05)
     scorer = ActionScorer(model, tokenizer)
     rows = collect_rollouts(ScoringPolicy(scorer, seed=0), "babyai/goto", num_episodes=2, num_envs=2, seed=7,
-                            max_episode_steps=4, progress=False)
+                            prompter=WindowedPrompter(history_window=2),
+                            settings=RolloutSettings(max_episode_steps=4, progress=False))
     return scorer, rows
 
 

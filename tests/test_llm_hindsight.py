@@ -25,7 +25,7 @@ from ricol_trl.reflectors import (
     reflect_dataset,
 )
 from ricol_trl.reflectors.trajectory import READ_COLUMNS
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import episodes
 
 ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
@@ -33,8 +33,8 @@ ACTIONS = ["turn left", "turn right", "go forward", "pick up", "drop", "toggle"]
 
 @pytest.fixture(scope="module")
 def goto_ds():
-    return collect_rollouts(RandomPolicy(1), "babyai/goto", num_episodes=3, num_envs=1, progress=False,
-                            max_episode_steps=8)
+    return collect_rollouts(RandomPolicy(1), "babyai/goto", num_episodes=3, num_envs=1,
+                            settings=RolloutSettings(max_episode_steps=8, progress=False))
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +92,8 @@ def test_the_prompt_is_exactly_the_trajectory_text(goto):
     assert HINDSIGHT_TEMPLATE.episode_messages(hindsight_views([public])[0][0]) == [system, user]
     assert rows[0]["env_state"] and rows[0]["env_state"] not in text
     # the per-step prompt shows every later step too (no elision)
-    long = collect_rollouts(RandomPolicy(2), "babyai/goto", num_episodes=1, num_envs=1, progress=False,
-                            max_episode_steps=20).to_list()
+    long = collect_rollouts(RandomPolicy(2), "babyai/goto", num_episodes=1, num_envs=1,
+                            settings=RolloutSettings(max_episode_steps=20, progress=False)).to_list()
     assert len(long) == 20
     _, step_user = HINDSIGHT_TEMPLATE.messages(hindsight_views([long])[0][3])
     assert "Step 3:" in step_user["content"] and "Step 19:" in step_user["content"]

@@ -42,7 +42,7 @@ TEMPERATURE = 0.7
 
 def babyai_messages(i: int, instruction: str = INSTRUCTION):
     history = [(f"a wall {j + 1} steps left", ACTIONS[j % 6]) for j in range(i % 3)]
-    return build_messages(instruction, f"a wall {i} steps forward\na red ball {i + 1} steps left", history)
+    return build_messages(instruction, f"a wall {i} steps forward\na red ball {i + 1} steps left", history, history_window=2)
 
 
 def lora_model(arch="llama", seed=0):

@@ -2,7 +2,8 @@ import pytest
 import torch
 
 from ricol_trl.models import load_model, make_tiny_model, make_tiny_tokenizer
-from ricol_trl.prompts import FEEDBACK_HEADER, build_messages
+from ricol_trl.prompts import (DEFAULT_HISTORY_WINDOW, FEEDBACK_HEADER, ConversationPrompter, WindowedPrompter,
+                               build_conversation, build_messages, check_history_window)
 
 
 def test_prompt_structure_and_window():
@@ -16,8 +17,9 @@ def test_prompt_structure_and_window():
 
 @pytest.mark.parametrize("position", ["after_observation", "before_observation", "system"])
 def test_feedback_positions_only_add_text(position):
-    plain = build_messages("INSTR", "the obs", [("o", "a")])
-    with_feedback = build_messages("INSTR", "the obs", [("o", "a")], feedback="go left", feedback_position=position)
+    plain = build_messages("INSTR", "the obs", [("o", "a")], history_window=2)
+    with_feedback = build_messages("INSTR", "the obs", [("o", "a")], history_window=2, feedback="go left",
+                                   feedback_position=position)
     assert len(plain) == len(with_feedback)
     changed = [i for i, (p, f) in enumerate(zip(plain, with_feedback, strict=True)) if p != f]
     assert changed == ([0] if position == "system" else [len(plain) - 1])
@@ -34,6 +36,50 @@ def test_prompt_argument_errors():
         build_messages("I", "o", history_window=-1)
     with pytest.raises(ValueError, match="feedback_position"):
         build_messages("I", "o", feedback="f", feedback_position="middle")
+
+
+def test_one_history_window_default_and_one_check():
+    from ricol_trl.cli import build_parser
+    from ricol_trl.trainer import RICOLConfig
+
+    history = [("obs 0", "act 0"), ("obs 1", "act 1")]
+    assert DEFAULT_HISTORY_WINDOW == 0 == WindowedPrompter().history_window
+    assert build_messages("I", "now", history) == build_messages("I", "now", history, history_window=0)
+    assert RICOLConfig.__dataclass_fields__["history_window"].default == DEFAULT_HISTORY_WINDOW
+    assert build_parser().parse_args(["eval"]).history_window == DEFAULT_HISTORY_WINDOW
+    assert check_history_window(3) == 3
+    # the same message from every place that takes a history window
+    for bad in (-1, 1.5, "2"):
+        message = f"history_window must be an integer >= 0, got {bad!r}"
+        for make in (check_history_window, lambda h: WindowedPrompter(history_window=h),
+                     lambda h: build_messages("I", "o", history_window=h)):
+            with pytest.raises(ValueError) as raised:
+                make(bad)
+            assert str(raised.value) == message
+
+
+class _Env:
+    instruction = "INSTR"
+
+
+def test_prompters_build_what_the_rollout_shows():
+    history = [(f"obs {i}", f"act {i}") for i in range(3)]
+    windowed = WindowedPrompter(history_window=2)
+    assert windowed.prompt(_Env(), "now", history, 3) == build_messages("INSTR", "now", history, history_window=2)
+    assert WindowedPrompter().prompt(_Env(), "now", history, 3) == build_messages("INSTR", "now", history, history_window=0)
+    seen = []
+
+    def feedback_fn(context):
+        seen.append(context)
+        return "go left"
+
+    with_feedback = WindowedPrompter(feedback_fn=feedback_fn).prompt(_Env(), "now", history, 3)
+    assert with_feedback == build_messages("INSTR", "now", history, history_window=0, feedback="go left")
+    assert seen[0]["observation"] == "now" and seen[0]["history"] is history and seen[0]["step"] == 3
+    assert isinstance(seen[0]["env"], _Env)
+    assert ConversationPrompter().prompt(_Env(), "now", history, 3) == build_conversation("INSTR", "now", history)
+    with pytest.raises(TypeError, match="feedback_fn"):   # the whole episode as one chat takes no feedback
+        ConversationPrompter(feedback_fn=feedback_fn)
 
 
 def test_tiny_model_is_deterministic_and_offline():

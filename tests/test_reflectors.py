@@ -29,7 +29,7 @@ from ricol_trl.reflectors import (
     parse_feedback,
     reflect_dataset,
 )
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import FEATURES, episodes, state_json
 
 # ---------------------------------------------------------------------------------------------
@@ -109,7 +109,8 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def keydoor_ds():
-    return collect_rollouts(RandomPolicy(3), "keydoor", num_episodes=4, num_envs=4, progress=False, max_episode_steps=4)
+    return collect_rollouts(RandomPolicy(3), "keydoor", num_episodes=4, num_envs=4,
+                            settings=RolloutSettings(max_episode_steps=4, progress=False))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -621,7 +622,8 @@ def _replay_check(reflector, env_id, seed, prefix_actions):
 
 @pytest.mark.parametrize("task", ["goto", "pickup"])
 def test_babyai_recommendations_follow_shortest_paths(task):
-    ds = collect_rollouts(RandomPolicy(7), f"babyai/{task}", num_episodes=2, num_envs=2, progress=False, max_episode_steps=24)
+    ds = collect_rollouts(RandomPolicy(7), f"babyai/{task}", num_episodes=2, num_envs=2,
+                          settings=RolloutSettings(max_episode_steps=24, progress=False))
     reflector = BabyAIHindsightReflector(style="recommend")
     brief = reflect_dataset(ds, BabyAIHindsightReflector(), progress=False)  # the default style
     out = reflect_dataset(ds, reflector, progress=False)
@@ -710,7 +712,8 @@ def test_keydoor_reflector(keydoor_ds):
 
 
 def test_noisy_flip_rate_wrong_actions_and_determinism():
-    ds = collect_rollouts(RandomPolicy(11), "keydoor", num_episodes=120, num_envs=16, progress=False)
+    ds = collect_rollouts(RandomPolicy(11), "keydoor", num_episodes=120, num_envs=16,
+                          settings=RolloutSettings(progress=False))
     eps = [ds.select(rows).to_list() for rows in episodes(ds).values()]
     base = KeyDoorHindsightReflector()
     noisy = NoisyReflector(base, accuracy=0.7, seed=5)
@@ -739,7 +742,8 @@ def test_noisy_flip_rate_wrong_actions_and_determinism():
 
 
 def test_noisy_babyai_recommends_non_optimal_and_free_text_swaps():
-    ds = collect_rollouts(RandomPolicy(2), "babyai/goto", num_episodes=1, num_envs=1, progress=False, max_episode_steps=16)
+    ds = collect_rollouts(RandomPolicy(2), "babyai/goto", num_episodes=1, num_envs=1,
+                          settings=RolloutSettings(max_episode_steps=16, progress=False))
     eps = [ds.to_list()]
     base = BabyAIHindsightReflector()
     out = NoisyReflector(base, accuracy=0.0, seed=1).reflect(eps)[0]
@@ -767,7 +771,8 @@ def test_noisy_babyai_recommends_non_optimal_and_free_text_swaps():
 def test_babaisai_adapter_on_a_real_episode():
     from ricol_trl.reflectors import BabaIsAIReflector
 
-    ds = collect_rollouts(RandomPolicy(0), "babaisai/goto_win", num_episodes=1, num_envs=1, progress=False, max_episode_steps=6)
+    ds = collect_rollouts(RandomPolicy(0), "babaisai/goto_win", num_episodes=1, num_envs=1,
+                          settings=RolloutSettings(max_episode_steps=6, progress=False))
     reflector = BabaIsAIReflector(max_nodes=20_000)
     out = reflect_dataset(ds, reflector, progress=False)
     for row in out:

@@ -4,7 +4,7 @@ Every test injects one fault into a real RICOL run (tiny model from config, real
 real HTTP on 127.0.0.1, real subprocesses killed with SIGKILL, a real full or read-only tmpfs)
 and checks that the run survives it and that no collected row is lost, duplicated or
 half-written. ``RICOL_FAULT_REPEATS=N`` runs every fault N times with different seeds (the figures
-of docs/reliability.md come from ``python benchmarks/reliability_report.py``, which does that);
+of docs/reliability.md come from ``python benchmarks/reliability/reliability_report.py``, which does that);
 ``RICOL_FAULT_REPORT=path`` appends one JSON line per survived run to ``path``.
 """
 
@@ -38,7 +38,8 @@ from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import with_feedback
 from ricol_trl.reflectors import KeyDoorHindsightReflector, OpenAIReflector, Reflection, reflect_dataset
 from ricol_trl.reflectors.prompting import parse_feedback
-from ricol_trl.rollout import GenerationPolicy, RandomPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import GenerationPolicy, RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import validate_trajectories
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,7 +221,7 @@ def test_hung_reflector_calls_leave_a_bounded_number_of_live_workers(tmp_path, a
     tried("Python reflector: hung for ever", "every reflect_views call sleeps for ever; timeout 0.3 s, 6+ calls, "
           "in worker processes and in threads")
     data = collect_rollouts(RandomPolicy(seed=attempt), "keydoor", num_episodes=8, num_envs=4, seed=attempt,
-                            max_episode_steps=4, progress=False)
+                            settings=RolloutSettings(max_episode_steps=4, progress=False))
     chunks = len(set(data["episode_id"]))   # chunk_steps=4 and episodes of 4 steps (keydoor needs 9): one call each
     assert chunks >= 6 and _live_reflector_workers() == (0, 0)
     # processes: each hung call's worker is killed, the next call forks a fresh one -- every call
@@ -304,7 +305,8 @@ def test_unmatched_free_text_actions_fall_back_and_get_no_weight(tmp_path, attem
     tried("policy: free text naming no action", "GenerationPolicy with an untrained tiny model (4 new tokens)")
     model, tokenizer = make_tiny_model()
     data = collect_rollouts(GenerationPolicy(model, tokenizer, max_new_tokens=4, seed=attempt), "keydoor",
-                            num_episodes=2, num_envs=2, max_episode_steps=4, progress=False)
+                            num_episodes=2, num_envs=2, prompter=WindowedPrompter(history_window=2),
+                            settings=RolloutSettings(max_episode_steps=4, progress=False))
     unmatched = [r for r in data if r["action_index"] == -1]
     assert unmatched and all(not r["valid_action"] for r in unmatched)
     assert all(r["action_played"] in r["actions"] for r in data)   # the env played its fallback
@@ -925,7 +927,8 @@ class _BadActions:
                                              (["go left", ""], "non-empty strings")])
 def test_a_malformed_action_set_is_refused_naming_the_environment(actions, message):
     with pytest.raises(ValueError, match=f"environment keydoor.*{message}"):
-        collect_rollouts(RandomPolicy(), lambda: _BadActions(actions), num_episodes=1, progress=False)
+        collect_rollouts(RandomPolicy(), lambda: _BadActions(actions), num_episodes=1,
+                         settings=RolloutSettings(progress=False))
 
 
 def test_a_tokenizer_without_a_chat_template_gets_chatml(tmp_path):
@@ -952,7 +955,8 @@ def test_reflection_cache_repairs_a_cut_last_line(tmp_path):
 
 
 def test_reflect_dataset_caps_feedback_from_any_reflector(tmp_path):
-    data = collect_rollouts(RandomPolicy(), "keydoor", num_episodes=1, max_episode_steps=3, progress=False)
+    data = collect_rollouts(RandomPolicy(), "keydoor", num_episodes=1,
+                            settings=RolloutSettings(max_episode_steps=3, progress=False))
     out = reflect_dataset(data, _OddReflector("enormous"), progress=False, max_feedback_chars=40)
     assert all(0 < len(f[0]) <= 40 for f in out["feedback"]) and out["reflector_errors"] == [0] * len(out)
     with pytest.raises(ValueError, match="max_feedback_chars must be >= 1"):
@@ -966,9 +970,9 @@ WIDE_ROLLOUT_BOUND_MIB = 256
 @pytest.mark.slow
 def test_a_256_environment_rollout_stays_within_its_memory_bound():
     """docs/reliability.md: a 256-environment BabyAI rollout with a tiny model adds less than
-    WIDE_ROLLOUT_BOUND_MIB of resident memory at its peak (benchmarks/soak.py measures it)."""
-    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--wide-only"], capture_output=True,
-                            text=True, timeout=600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    WIDE_ROLLOUT_BOUND_MIB of resident memory at its peak (benchmarks/reliability/soak.py measures it)."""
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reliability" / "soak.py"), "--wide-only"],
+                            capture_output=True, text=True, timeout=600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert result.returncode == 0, result.stderr[-3000:]
     measured = json.loads(result.stdout.strip().splitlines()[-1])
     assert measured["episodes"] == 256 and measured["rows"] <= 256 * 3

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from ricol_trl.models import make_tiny_model
-from ricol_trl.prompts import FEEDBACK_HEADER, build_messages, split_messages, with_feedback
-from ricol_trl.ricl import add_advantages, score_with_feedback
-from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+from ricol_trl.prompts import FEEDBACK_HEADER, WindowedPrompter, build_messages, split_messages, with_feedback
+from ricol_trl.ricl import add_advantages, score_with_feedback, score_with_feedback_and_teacher
+from ricol_trl.rollout import RolloutSettings, ScoringPolicy, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 
 from precision_tolerance import RUN_PRECISION, assert_close, tolerance
@@ -19,8 +19,9 @@ pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
 def scored():
     model, tokenizer = make_tiny_model(seed=9)
     scorer = ActionScorer(model, tokenizer, batch_size=8, precision=RUN_PRECISION)   # CI runs both
-    ds = collect_rollouts(ScoringPolicy(scorer, seed=1), "keydoor", num_episodes=2, num_envs=2, progress=False,
-                          max_episode_steps=6)
+    ds = collect_rollouts(ScoringPolicy(scorer, seed=1), "keydoor", num_episodes=2, num_envs=2,
+                          prompter=WindowedPrompter(history_window=2),
+                          settings=RolloutSettings(max_episode_steps=6, progress=False))
     # two samples per step; every third step has no feedback at all, some have one empty sample
     feedback = [["", ""] if i % 3 == 0 else ["go left to fetch the key", "" if i % 2 else "go right"] for i in range(len(ds))]
     ds = ds.add_column("feedback", feedback)
@@ -30,10 +31,11 @@ def scored():
 
 def test_prompt_round_trip_and_insertion():
     history = [("obs a", "go left"), ("obs b", "go right")]
-    plain = build_messages("INSTR", "obs c", history)
+    plain = build_messages("INSTR", "obs c", history, history_window=2)
     assert split_messages(plain) == ("INSTR", "obs c", history)
     assert with_feedback(plain, None) == plain
-    assert with_feedback(plain, "fb", "system") == build_messages("INSTR", "obs c", history, feedback="fb", feedback_position="system")
+    assert with_feedback(plain, "fb", "system") == build_messages("INSTR", "obs c", history, history_window=2, feedback="fb",
+                                                                  feedback_position="system")
     with pytest.raises(ValueError, match="build_messages"):
         with_feedback([{"role": "user", "content": "hi"}], "fb")
     with pytest.raises(ValueError, match="already holds feedback"):
@@ -111,7 +113,7 @@ def test_token_teacher_columns_and_vocabulary_teacher(scored):
     for row in adv:   # log p'(y_i) = log p(y_i) + delta_i, averaged over the two samples
         expected = torch.tensor(row["token_logprobs_base"]) + torch.tensor(row["token_delta"]).mean(0)
         assert torch.allclose(torch.tensor(row["token_logprobs_icl"]), expected, atol=1e-6)
-    again, teachers = score_with_feedback(ds, scorer, chunk_size=5, progress=False, teacher_logprobs=True)
+    again, teachers = score_with_feedback_and_teacher(ds, scorer, chunk_size=5, progress=False)
     assert again["logprobs_icl"] == out["logprobs_icl"] and len(teachers) == len(ds)
     for i in (0, 1, 2):
         row, feedback = again[i], ds[i]["feedback"]
@@ -126,8 +128,7 @@ def test_token_teacher_columns_and_vocabulary_teacher(scored):
         # the teacher is stored in float16 (1e-2 absolute on log-probs near -6); in bf16 its chunked
         # scoring and this one-state scoring round differently too
         assert torch.allclose(teachers[i].float(), expected, atol=tolerance(1e-2, scale=expected.abs().max()), rtol=1e-3)
-    with pytest.raises(ValueError, match="token_level=True"):
-        score_with_feedback(ds, scorer, token_level=False, teacher_logprobs=True, progress=False)
+    assert again["token_delta"] == out["token_delta"]   # the same scores, the teacher besides
 
 
 def _state(pos, step):

@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/ricl_evidence.py: the whole pipeline with a tiny model and tiny sizes."""
+"""Smoke test of benchmarks/signal/ricl_evidence.py: the whole pipeline with a tiny model and tiny sizes."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def _probability(x) -> bool:
 
 
 def test_ricl_evidence_smoke(tmp_path, capsys):
-    bench = load_benchmark("ricl_evidence")
+    bench = load_benchmark("signal/ricl_evidence")
     output = tmp_path / "evidence.json"
     plot = tmp_path / "keydoor.png"
     results = bench.main([
@@ -68,7 +68,7 @@ def test_ricl_evidence_smoke(tmp_path, capsys):
 
 
 def test_advantage_errors_metric():
-    bench = load_benchmark("ricl_evidence")
+    bench = load_benchmark("signal/ricl_evidence")
     exact = np.zeros((2, 3, 2, 2))
     exact[..., 0], exact[..., 1] = 0.2, -0.1
     d = np.ones((2, 3, 2))

@@ -6,8 +6,9 @@ import torch
 
 from ricol_trl.envs import make_env
 from ricol_trl.models import make_tiny_model
-from ricol_trl.prompts import FEEDBACK_HEADER
-from ricol_trl.rollout import Decision, GenerationPolicy, RandomPolicy, ScoringPolicy, collect_rollouts, run_rollouts
+from ricol_trl.prompts import DEFAULT_HISTORY_WINDOW, FEEDBACK_HEADER, ConversationPrompter, WindowedPrompter
+from ricol_trl.rollout import (Decision, GenerationPolicy, RandomPolicy, RolloutSettings, ScoringPolicy, collect_rollouts,
+                               run_rollouts)
 from ricol_trl.scoring import uniform_logprobs
 from ricol_trl.trajectories import (
     FEATURES,
@@ -20,6 +21,11 @@ from ricol_trl.trajectories import (
 )
 
 
+#: the paper's BabyAI prompt: the last two steps besides the observation
+TWO_STEPS = WindowedPrompter(history_window=2)
+QUIET = RolloutSettings(progress=False)
+
+
 @pytest.fixture(scope="module")
 def tiny():
     return make_tiny_model(seed=0)
@@ -29,7 +35,7 @@ def tiny():
 def babyai_rollout(tiny):
     model, tokenizer = tiny
     policy = ScoringPolicy(model, tokenizer, seed=0)
-    return collect_rollouts(policy, "babyai/goto", num_episodes=5, num_envs=3, seed=10, progress=False)
+    return collect_rollouts(policy, "babyai/goto", num_episodes=5, num_envs=3, seed=10, prompter=TWO_STEPS, settings=QUIET)
 
 
 def test_rollout_schema_and_episode_structure(babyai_rollout):
@@ -86,7 +92,8 @@ def test_summary_matches_rows(babyai_rollout):
 def test_rollouts_are_reproducible(tiny):
     model, tokenizer = tiny
     runs = [
-        collect_rollouts(ScoringPolicy(model, tokenizer, seed=7), "keydoor", num_episodes=3, num_envs=2, progress=False)
+        collect_rollouts(ScoringPolicy(model, tokenizer, seed=7), "keydoor", num_episodes=3, num_envs=2, prompter=TWO_STEPS,
+                         settings=QUIET)
         for _ in range(2)
     ]
     assert runs[0]["action"] == runs[1]["action"]
@@ -95,14 +102,16 @@ def test_rollouts_are_reproducible(tiny):
 
 def test_greedy_rollout_takes_argmax(tiny):
     model, tokenizer = tiny
-    ds = collect_rollouts(ScoringPolicy(model, tokenizer), "keydoor", num_episodes=2, num_envs=2, greedy=True, progress=False)
+    ds = collect_rollouts(ScoringPolicy(model, tokenizer), "keydoor", num_episodes=2, num_envs=2, prompter=TWO_STEPS,
+                          settings=RolloutSettings(greedy=True, progress=False))
     for row in ds:
         lp = row["action_logprobs"]
         assert row["action_index"] == max(range(len(lp)), key=lp.__getitem__)
 
 
 def test_random_policy_solves_some_keydoor_episodes_and_rewards_match_env():
-    ds = collect_rollouts(RandomPolicy(seed=1), "keydoor", num_episodes=40, num_envs=8, progress=False, env_kwargs={"length": 4})
+    ds = collect_rollouts(RandomPolicy(seed=1), "keydoor", num_episodes=40, num_envs=8, env_kwargs={"length": 4},
+                          settings=QUIET)
     summary = summarize(ds)
     assert 0.0 < summary["success_rate"] < 1.0
     for rows in episodes(ds).values():
@@ -113,8 +122,8 @@ def test_random_policy_solves_some_keydoor_episodes_and_rewards_match_env():
 def test_mixed_env_specs_and_factories(tiny):
     model, tokenizer = tiny
     specs = ["keydoor", lambda: make_env("babyai/pickup")]
-    ds = collect_rollouts(ScoringPolicy(model, tokenizer), specs, num_episodes=4, num_envs=4, progress=False,
-                          max_episode_steps=5)
+    ds = collect_rollouts(ScoringPolicy(model, tokenizer), specs, num_episodes=4, num_envs=4, prompter=TWO_STEPS,
+                          settings=RolloutSettings(max_episode_steps=5, progress=False))
     env_ids = {r["episode_id"]: r["env_id"] for r in ds}
     assert sorted(env_ids.values()) == ["babyai/pickup", "babyai/pickup", "keydoor", "keydoor"]
     for rows in episodes(ds).values():
@@ -124,8 +133,9 @@ def test_mixed_env_specs_and_factories(tiny):
 def test_feedback_fn_goes_into_prompt(tiny):
     model, tokenizer = tiny
     ds = collect_rollouts(
-        ScoringPolicy(model, tokenizer), "keydoor", num_episodes=1, num_envs=1, progress=False,
-        max_episode_steps=3, feedback_fn=lambda ctx: f"step {ctx['step']}: go left",
+        ScoringPolicy(model, tokenizer), "keydoor", num_episodes=1, num_envs=1,
+        prompter=WindowedPrompter(history_window=2, feedback_fn=lambda ctx: f"step {ctx['step']}: go left"),
+        settings=RolloutSettings(max_episode_steps=3, progress=False),
     )
     for row in ds:
         content = row["prompt"][-1]["content"]
@@ -136,7 +146,7 @@ def test_feedback_fn_goes_into_prompt(tiny):
 def test_generation_policy_free_text(tiny):
     model, tokenizer = tiny
     ds = collect_rollouts(GenerationPolicy(model, tokenizer, max_new_tokens=3), "babyai/goto", num_episodes=2,
-                          num_envs=2, progress=False, max_episode_steps=4)
+                          num_envs=2, prompter=TWO_STEPS, settings=RolloutSettings(max_episode_steps=4, progress=False))
     validate_trajectories(ds)
     for row in ds:
         assert row["action_logprobs"] == []
@@ -155,11 +165,44 @@ def test_invalid_arguments():
     with pytest.raises(ValueError, match="seeds"):
         collect_rollouts(RandomPolicy(), "keydoor", num_episodes=2, seeds=[1])
     with pytest.raises(ValueError, match="unknown environment id"):
-        collect_rollouts(RandomPolicy(), "babyai/gotoo", num_episodes=1, progress=False)
+        collect_rollouts(RandomPolicy(), "babyai/gotoo", num_episodes=1, settings=QUIET)
+
+
+def test_settings_are_checked_when_made_naming_the_fix():
+    with pytest.raises(ValueError, match="stop_on_repeat needs greedy=True"):
+        RolloutSettings(stop_on_repeat=True)
+    with pytest.raises(ValueError, match="max_episode_steps must be None .* or >= 1, got 0"):
+        RolloutSettings(max_episode_steps=0)
+    with pytest.raises(ValueError, match=r"gamma must be in \[0, 1\]"):
+        RolloutSettings(gamma=1.5)
+    with pytest.raises(ValueError, match="max_env_failures must be >= 0"):
+        RolloutSettings(max_env_failures=-1)
+    with pytest.raises(ValueError, match="history_window must be an integer >= 0"):
+        WindowedPrompter(history_window=-1)
+    settings = RolloutSettings(greedy=True, stop_on_repeat=True)
+    with pytest.raises(AttributeError):   # frozen: a value, shared safely between calls
+        settings.greedy = False
+    with pytest.raises(TypeError, match="prompter must have a prompt"):
+        collect_rollouts(RandomPolicy(), "keydoor", num_episodes=1, prompter=2, settings=QUIET)
+    with pytest.raises(TypeError, match="settings must be a RolloutSettings"):
+        collect_rollouts(RandomPolicy(), "keydoor", num_episodes=1, settings={"greedy": True})
+    with pytest.raises(TypeError):   # the knobs are the settings' now, and everything after num_episodes is a keyword
+        collect_rollouts(RandomPolicy(), "keydoor", 1, greedy=True)
+    with pytest.raises(TypeError):
+        collect_rollouts(RandomPolicy(), "keydoor", 1, 8)
+
+
+def test_the_default_prompt_is_the_observation_alone():
+    rows = collect_rollouts(RandomPolicy(seed=0), "keydoor", num_episodes=1, settings=RolloutSettings(max_episode_steps=3,
+                                                                                                        progress=False))
+    assert DEFAULT_HISTORY_WINDOW == 0 and [len(r["prompt"]) for r in rows] == [2, 2, 2]
+    two = collect_rollouts(RandomPolicy(seed=0), "keydoor", num_episodes=1, prompter=TWO_STEPS,
+                           settings=RolloutSettings(max_episode_steps=3, progress=False))
+    assert [len(r["prompt"]) for r in two] == [2, 4, 6] and two["action"] == rows["action"]
 
 
 def test_progress_bar_counts_episodes(capsys):
-    collect_rollouts(RandomPolicy(), "keydoor", num_episodes=3, num_envs=2, progress=True)
+    collect_rollouts(RandomPolicy(), "keydoor", num_episodes=3, num_envs=2, settings=RolloutSettings(progress=True))
     err = capsys.readouterr().err
     assert "episodes" in err and "3/3" in err
 
@@ -247,7 +290,7 @@ def test_an_environment_that_raises_loses_only_that_episode():
     factory = lambda: _FlakyKeyDoor(bad_reset={1}, bad_step={3})  # noqa: E731
     with pytest.warns(UserWarning, match="dropped"):
         rollout = run_rollouts(RandomPolicy(seed=0), factory, num_episodes=5, num_envs=2, seed=0,
-                               max_episode_steps=4, progress=False)
+                               settings=RolloutSettings(max_episode_steps=4, progress=False))
     ds = rollout.rows
     assert sorted((d.episode, d.seed) for d in rollout.dropped) == [(1, 1), (3, 3)] and rollout.fallbacks == 0
     assert "OSError" in rollout.dropped[0].error or "RuntimeError" in rollout.dropped[0].error
@@ -263,7 +306,8 @@ def test_an_environment_that_raises_loses_only_that_episode():
 def test_too_many_environment_failures_stop_with_a_clear_error():
     factory = lambda: _FlakyKeyDoor(bad_reset=set(range(100)))  # noqa: E731
     with pytest.warns(UserWarning), pytest.raises(RuntimeError, match="max_env_failures=2"):
-        collect_rollouts(RandomPolicy(seed=0), factory, num_episodes=3, num_envs=1, max_env_failures=2, progress=False)
+        collect_rollouts(RandomPolicy(seed=0), factory, num_episodes=3, num_envs=1,
+                         settings=RolloutSettings(max_env_failures=2, progress=False))
 
 
 class _ObservationPolicy:
@@ -280,9 +324,10 @@ class _ObservationPolicy:
 
 def test_stop_on_repeat_ends_greedy_cycles_with_the_outcome_of_playing_them_out():
     seeds = list(range(300, 312))
-    kwargs = dict(num_episodes=len(seeds), num_envs=4, seeds=seeds, history_window=0, greedy=True, progress=False)
-    full = collect_rollouts(_ObservationPolicy(), "babyai/goto", **kwargs)
-    cut = collect_rollouts(_ObservationPolicy(), "babyai/goto", stop_on_repeat=True, **kwargs)
+    kwargs = dict(num_episodes=len(seeds), num_envs=4, seeds=seeds, prompter=WindowedPrompter(history_window=0))
+    full = collect_rollouts(_ObservationPolicy(), "babyai/goto", settings=RolloutSettings(greedy=True, progress=False), **kwargs)
+    cut = collect_rollouts(_ObservationPolicy(), "babyai/goto", **kwargs,
+                           settings=RolloutSettings(greedy=True, stop_on_repeat=True, progress=False))
     full_eps, cut_eps = episodes(full), episodes(cut)
     assert sorted(full_eps) == sorted(cut_eps)
     shorter = 0
@@ -297,14 +342,14 @@ def test_stop_on_repeat_ends_greedy_cycles_with_the_outcome_of_playing_them_out(
     assert shorter > 0                                        # some episode did cycle, and was cut
     assert len(cut) < len(full)
     with pytest.raises(ValueError, match="greedy"):
-        collect_rollouts(_ObservationPolicy(), "babyai/goto", num_episodes=1, stop_on_repeat=True)
+        RolloutSettings(stop_on_repeat=True)
 
 
 def test_conversation_prompts_grow_and_decisions_come_back(tiny):
     model, tokenizer = tiny
     policy = ScoringPolicy(model, tokenizer, seed=0)
-    rollout = run_rollouts(policy, "keydoor", num_episodes=3, num_envs=2, max_episode_steps=4, conversation=True,
-                           keep_decisions=True, progress=False)
+    rollout = run_rollouts(policy, "keydoor", num_episodes=3, num_envs=2, prompter=ConversationPrompter(),
+                           settings=RolloutSettings(max_episode_steps=4, keep_decisions=True, progress=False))
     rows = rollout.rows
     assert sorted(rollout.decisions) == sorted(set(rows["episode_id"]))
     for episode, decisions in rollout.decisions.items():
@@ -318,9 +363,9 @@ def test_conversation_prompts_grow_and_decisions_come_back(tiny):
                 assert row["prompt"][-2] == {"role": "assistant", "content": steps[step - 1]["action_played"]}
             assert decision.text == row["action"] and decision.token_ids == policy.scorer.completion_ids(row["action"])
             assert len(decision.token_logprobs) == len(decision.token_ids) and all(lp <= 0 for lp in decision.token_logprobs)
-    assert run_rollouts(policy, "keydoor", num_episodes=1, progress=False).decisions == {}   # only when asked
-    with pytest.raises(ValueError, match="no feedback_fn"):
-        run_rollouts(policy, "keydoor", num_episodes=1, conversation=True, feedback_fn=lambda c: "x", progress=False)
+    assert run_rollouts(policy, "keydoor", num_episodes=1, settings=QUIET).decisions == {}   # only when asked
+    with pytest.raises(TypeError, match="feedback_fn"):   # the whole episode as one chat takes no feedback
+        ConversationPrompter(feedback_fn=lambda c: "x")
 
 
 def test_seed_interval_is_the_t_interval_of_the_seed_means():

@@ -144,9 +144,9 @@ def test_bf16_weights_through_model_init_kwargs(tmp_path):
     _train(trainer)
 
 
-# ------------------------------------------------------------------ benchmarks/gpu_check.sh
+# ------------------------------------------------------------------ benchmarks/cost/gpu_check.sh
 def _gpu_check(*args: str, **env: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "benchmarks/gpu_check.py"), *args], capture_output=True,
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks/cost/gpu_check.py"), *args], capture_output=True,
                           text=True, timeout=600, cwd=str(ROOT), env={**os.environ, "OMP_NUM_THREADS": "1", **env})
 
 

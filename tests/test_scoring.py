@@ -28,7 +28,8 @@ def make_prompts(n=5, mission_variety=False):
     for i in range(n):
         instruction = INSTRUCTION.replace("red ball", f"blue key {i}") if mission_variety and i % 2 else INSTRUCTION
         history = [(f"a wall {j + 1} steps left", ACTIONS[j % 6]) for j in range(i)]
-        prompts.append(build_messages(instruction, f"a wall {i} steps forward\na red ball 1 step left", history))
+        prompts.append(build_messages(instruction, f"a wall {i} steps forward\na red ball 1 step left", history,
+                                      history_window=2))
     return prompts
 
 

@@ -359,3 +359,23 @@ def test_the_public_api_check_catches_each_former_private_use():
     assert len(found) == len(expected), "\n".join(found)
     for (line, what), text in zip(expected, found):
         assert text.startswith(f"<string>:{line}: {what}"), (text, line, what)
+
+
+# ------------------------------------------------------------------ sizes a reader can hold
+def _definitions():
+    for path in sorted(ROOT.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                yield path.relative_to(ROOT.parent), node
+
+
+def test_no_function_in_the_package_is_over_100_lines():
+    long = [f"{path}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+            for path, node in _definitions()
+            if not isinstance(node, ast.ClassDef) and node.end_lineno - node.lineno + 1 > 100]
+    assert not long, long
+
+
+def test_the_trainer_class_stays_a_trainer():
+    (trainer,) = [node for path, node in _definitions() if isinstance(node, ast.ClassDef) and node.name == "RICOLTrainer"]
+    assert trainer.end_lineno - trainer.lineno + 1 <= 450

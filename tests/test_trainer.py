@@ -21,7 +21,8 @@ from ricol_trl.advantages import ricl_target
 from ricol_trl.models import make_tiny_model
 from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
 from ricol_trl.ricl import add_advantages
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.scoring import ActionScorer, encode_prompt
 
 pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
@@ -333,7 +334,8 @@ def test_kl_to_base_is_zero_before_training_and_logged(tmp_path):
 
 # ---------------------------------------------------------------------------------- offline mode
 def test_offline_mode_trains_on_a_saved_dataset(tmp_path):
-    data = collect_rollouts(RandomPolicy(seed=3), "keydoor", num_episodes=3, num_envs=3, progress=False)
+    data = collect_rollouts(RandomPolicy(seed=3), "keydoor", num_episodes=3, num_envs=3,
+                            prompter=WindowedPrompter(history_window=2), settings=RolloutSettings(progress=False))
     data.save_to_disk(str(tmp_path / "keydoor-trajectories"))
     loaded = datasets.load_from_disk(str(tmp_path / "keydoor-trajectories"))
     model, tokenizer = make_tiny_model()
@@ -461,13 +463,14 @@ def test_checkpoints_are_sealed_before_the_older_ones_are_deleted(tmp_path):
     assert trainer.args.save_total_limit is None and trainer.args.sealed_save_total_limit == 2
     out = tmp_path / "out"
     at_seal, after_save = [], []
-    seal = trainer._seal_checkpoint
+    sealer = next(c for c in trainer.callback_handler.callbacks if hasattr(c, "seal"))
+    seal = sealer.seal
 
-    def recording_seal(folder):
+    def recording_seal(args, folder):
         at_seal.append((folder.name, sorted(p.name for p in out.glob("checkpoint-*"))))
-        seal(folder)
+        seal(args, folder)
 
-    trainer._seal_checkpoint = recording_seal
+    sealer.seal = recording_seal
 
     class AfterSave(TrainerCallback):   # added after the trainer's own: sees each save finished
         def on_save(self, args, state, control, **kwargs):

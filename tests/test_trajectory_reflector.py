@@ -20,7 +20,7 @@ from ricol_trl.reflectors import (
     reflect_dataset,
 )
 from ricol_trl.reflectors.trajectory import READ_COLUMNS, dead_reckon, parse_mission, parse_observation
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import episodes
 
 from example_runs import run_example_shrunk
@@ -46,7 +46,7 @@ def _episode(mission: str, steps: list[tuple[str, str]], final: str, success: bo
 
 def _real_episodes(env_id: str, n: int = 4, seed: int = 400_000) -> datasets.Dataset:
     return collect_rollouts(RandomPolicy(seed=0), env_id, num_episodes=n, num_envs=n, seed=seed,
-                            max_episode_steps=40, progress=False)
+                            settings=RolloutSettings(max_episode_steps=40, progress=False))
 
 
 def _grouped(data: datasets.Dataset) -> list[list[dict]]:

@@ -26,7 +26,7 @@ from ricol_trl.envs import (
     register_env,
 )
 from ricol_trl.models import make_tiny_model
-from ricol_trl.rollout import Decision, collect_rollouts
+from ricol_trl.rollout import Decision, RolloutSettings, collect_rollouts
 
 ACTIONS = ["decrement", "increment", "submit"]   # the tool methods, sorted by name as TRL lists them
 
@@ -357,8 +357,8 @@ def test_make_env_wraps_a_registered_trl_environment():
 
 @pytest.mark.parametrize("spec", [CounterGame, lambda: CounterGame(), CounterGame()], ids=["class", "factory", "instance"])
 def test_rollouts_record_the_actions_and_the_reward_read_at_the_step_cap(spec):
-    rows = collect_rollouts(Always("increment"), spec, num_episodes=4, num_envs=2, seed=0, max_episode_steps=2,
-                            progress=False)
+    rows = collect_rollouts(Always("increment"), spec, num_episodes=4, num_envs=2, seed=0,
+                            settings=RolloutSettings(max_episode_steps=2, progress=False))
     assert len(rows) == 8
     for episode in sorted(set(rows["episode_id"])):
         steps = [r for r in rows if r["episode_id"] == episode]
@@ -376,14 +376,17 @@ def test_an_instance_that_cannot_be_copied_is_refused_naming_the_fix():
     game = CounterGame()
     game.lock = __import__("threading").Lock()   # not deep-copyable
     with pytest.raises(TypeError, match=r"CounterGame plays in several slots.*give its class or a factory"):
-        collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=2, max_episode_steps=2, progress=False)
-    rows = collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=1, max_episode_steps=2, progress=False)
+        collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=2,
+                         settings=RolloutSettings(max_episode_steps=2, progress=False))
+    rows = collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=1,
+                            settings=RolloutSettings(max_episode_steps=2, progress=False))
     assert len(rows) == 4
 
 
 def test_the_rollout_closes_what_it_built_not_the_instance_it_was_given():
     game = CounterGame()
-    collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=2, max_episode_steps=1, progress=False)
+    collect_rollouts(Always("increment"), game, num_episodes=2, num_envs=2,
+                     settings=RolloutSettings(max_episode_steps=1, progress=False))
     assert not hasattr(game, "closed") and game.reward_reads == 1   # played one episode, still open
     built = []
 
@@ -392,7 +395,8 @@ def test_the_rollout_closes_what_it_built_not_the_instance_it_was_given():
             super().__init__()
             built.append(self)
 
-    collect_rollouts(Always("increment"), Recorded, num_episodes=2, num_envs=2, max_episode_steps=1, progress=False)
+    collect_rollouts(Always("increment"), Recorded, num_episodes=2, num_envs=2,
+                     settings=RolloutSettings(max_episode_steps=1, progress=False))
     assert len(built) == 2 and all(g.closed for g in built)
 
 

@@ -27,7 +27,7 @@ from ricol_trl.viewer import ViewerInputError, build_viewer, serve
 from ricol_trl.viewer.pictures import PictureTable, draw_state, family_of, state_key
 from test_trainer import trainer_for
 
-viewer_load = load_benchmark("viewer_load")
+viewer_load = load_benchmark("reliability/viewer_load")
 PAYLOAD = "<script>window.__pwned=1</script><img src=x onerror=alert(1)>"
 
 

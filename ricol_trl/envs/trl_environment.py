@@ -13,8 +13,8 @@ through the text-environment protocol of :mod:`ricol_trl.envs.base`:
 * ``get_reward()`` read at the episode's end -> the reward of the last step (0 on every other step).
 
 :func:`as_text_env` makes this decision for anything given as an environment: text environments
-pass through, other objects with a ``reset`` method are wrapped. The rollout (``env=`` of
-:func:`~ricol_trl.rollout.run_rollouts` and of ``RICOLTrainer``) and :func:`~ricol_trl.envs.make_env`
+pass through, other objects with a ``reset`` method are wrapped. The rollout (``envs`` of
+:func:`~ricol_trl.rollout.run_rollouts`, ``env=`` of ``RICOLTrainer``) and :func:`~ricol_trl.envs.make_env`
 call it, so a TRL environment class, factory or instance can be given as it is.
 """
 
@@ -113,9 +113,9 @@ class TRLEnvironmentAdapter(TextEnv):
 
     * ``done`` becomes truthy: ``terminated=True``;
     * ``max_steps`` steps were played: ``truncated=True``;
-    * a step cap outside the adapter (the rollout's and trainer's ``max_episode_steps``, i.e.
-      :class:`~ricol_trl.envs.wrappers.TimeLimit`) truncates the episode: ``TimeLimit`` calls
-      :meth:`on_truncation` on that step and adds the reward to it.
+    * a step cap outside the adapter (the rollout's ``RolloutSettings.max_episode_steps`` and the
+      trainer's ``max_episode_steps``, i.e. :class:`~ricol_trl.envs.wrappers.TimeLimit`) truncates
+      the episode: ``TimeLimit`` calls :meth:`on_truncation` on that step and adds the reward to it.
 
     The last step's ``info["success"]`` is the object's ``success`` attribute when it has one (not
     a method), else ``reward > 0``. Without ``get_reward`` (and without ``reward_fn``) every reward
@@ -346,7 +346,7 @@ def as_text_env(env: Any, **adapter_kwargs: Any) -> Any:
 
     Raises:
         TypeError: ``env`` is neither (a class is refused too: pass an instance, or give the class
-            as ``env=`` to the rollout or the trainer, which call it as a factory).
+            as ``envs`` to the rollout or ``env=`` to the trainer, which call it as a factory).
     """
     if is_text_env(env) and not isinstance(env, type):
         return env

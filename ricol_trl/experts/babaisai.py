@@ -447,29 +447,11 @@ def _push_search(game: BabaIsAIGame, max_nodes: int, max_depth: int, heuristic: 
                 if best_g.get(key) != g or expanded.get(key, _INF) <= g:
                     continue
             else:
-                cells = parent.split(",")
-                if path:  # walk YOU from its cell to q first
-                    start = _key_you_cells(parent, parent_rules.you)[0]
-                    mover = cells[start][-1]
-                    cells[start] = cells[start][:-1]
-                    cells[q] = cells[q] + mover
-                won, ruleset = advance(cells, width, action, parent_rules, [q] if q >= 0 else None)
-                if won:
-                    if g < best_win[0]:
-                        best_win[:] = [g, parent, path + str(action)]
+                played = _play_queued(parent, parent_rules, q, action, path, g, f, width, best_g, parents, best_win,
+                                      bound, queue)
+                if played is None:
                     continue
-                key = ",".join(cells)
-                known = best_g.get(key)
-                if (known is not None and known <= g) or not _key_has_reference(key, ruleset.last_you):
-                    continue
-                h = bound(cells, ruleset)
-                if h >= _INF:
-                    continue
-                best_g[key] = g
-                parents[key] = (parent, path + str(action))
-                if g + h > f:
-                    queue(g + h, (0, key, ruleset, -1, 0, "", g))
-                    continue
+                key, ruleset = played
             if best_win[1] is not None and best_win[0] <= f:
                 break
             if nodes >= max_nodes:
@@ -494,6 +476,38 @@ def _push_search(game: BabaIsAIGame, max_nodes: int, max_depth: int, heuristic: 
             return finish(best_win[1], best_win[2], best_win[0])
         result.unproven_actions = finish(best_win[1], best_win[2], best_win[0]).actions
     return result
+
+
+def _play_queued(parent: str, parent_rules: RuleSet, q: int, action: int, path: str, g: int, f: int, width: int,
+                 best_g: dict, parents: dict, best_win: list, bound: Any, queue: Any) -> tuple[str, RuleSet] | None:
+    """Play a move queued by :func:`_push_search` (walk YOU from its cell to ``q`` along ``path``,
+    then ``action``, from state ``parent``) and record the state it reaches at cost ``g``: the
+    ``(key, rules)`` to expand now when its ``f`` is the current one, else ``None`` (a win, kept in
+    ``best_win``; a state already reached as cheaply, or dead; or one queued for a later ``f``)."""
+    cells = parent.split(",")
+    if path:  # walk YOU from its cell to q first
+        start = _key_you_cells(parent, parent_rules.you)[0]
+        mover = cells[start][-1]
+        cells[start] = cells[start][:-1]
+        cells[q] = cells[q] + mover
+    won, ruleset = advance(cells, width, action, parent_rules, [q] if q >= 0 else None)
+    if won:
+        if g < best_win[0]:
+            best_win[:] = [g, parent, path + str(action)]
+        return None
+    key = ",".join(cells)
+    known = best_g.get(key)
+    if (known is not None and known <= g) or not _key_has_reference(key, ruleset.last_you):
+        return None
+    h = bound(cells, ruleset)
+    if h >= _INF:
+        return None
+    best_g[key] = g
+    parents[key] = (parent, path + str(action))
+    if g + h > f:
+        queue(g + h, (0, key, ruleset, -1, 0, "", g))
+        return None
+    return key, ruleset
 
 
 def _expand(

@@ -155,35 +155,20 @@ def reflect_dataset(
     table = dataset.select_columns(columns).to_list() if len(dataset) else []
     order = list(groups.values())
     episodes = [[table[i] for i in rows] for rows in order]
-    n = len(dataset)
-    feedback = [[""] * num_samples for _ in range(n)]
-    raw = [[""] * num_samples for _ in range(n)]
-    recommended = [[""] * num_samples for _ in range(n)]
-    errors = [0] * n
-    optimal = [[] for _ in range(n)]
-    first_error = None
+    collected = _FeedbackColumns(len(dataset), num_samples, max_feedback_chars)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n * num_samples, desc=f"reflect ({reflector.name})", unit="step")
+        bar = tqdm(total=len(dataset) * num_samples, desc=f"reflect ({reflector.name})", unit="step")
     runner = make_runner(reflector, cache, worker) if timeout is not None else None
     try:
         for sample in range(num_samples):
             for start, chunk in _chunks(episodes, chunk_steps):
                 answers = _reflect_chunk(reflector, chunk, sample, cache, timeout, runner)
                 for offset, per_episode in enumerate(answers):
-                    indices = order[start + offset]
-                    for row_index, reflection in zip(indices, per_episode):
-                        text = reflection.feedback or ""
-                        feedback[row_index][sample] = cut_feedback(text, max_feedback_chars) if text else ""
-                        raw[row_index][sample] = (reflection.raw or "")[:MAX_RAW_CHARS]
-                        recommended[row_index][sample] = reflection.recommended_action or ""
-                        errors[row_index] += int(reflection.error is not None)
-                        if reflection.optimal_actions and not optimal[row_index]:
-                            optimal[row_index] = list(reflection.optimal_actions)
-                        if reflection.error is not None and first_error is None:
-                            first_error = reflection.error
+                    for row_index, reflection in zip(order[start + offset], per_episode):
+                        collected.record(row_index, sample, reflection)
                 if bar is not None:
                     bar.update(sum(len(rows) for rows in chunk))
     finally:
@@ -191,13 +176,39 @@ def reflect_dataset(
             runner.close()
         if bar is not None:
             bar.close()
-    if first_error is not None:
-        warnings.warn(f"reflector {reflector.name}: {sum(errors)} of {n * num_samples} step samples failed and get no "
-                      f"feedback (first error: {first_error})")
-    present = [c for c in FEEDBACK_COLUMNS if c in dataset.column_names]
-    out = dataset.remove_columns(present) if present else dataset
-    values = {"feedback": feedback, "feedback_raw": raw, "feedback_action": recommended, "reflector_errors": errors,
-              "optimal_actions": optimal}
-    for name, feature in FEEDBACK_COLUMNS.items():
-        out = out.add_column(name, values[name], feature=feature)
-    return out
+    if collected.first_error is not None:
+        warnings.warn(f"reflector {reflector.name}: {sum(collected.values['reflector_errors'])} of "
+                      f"{len(dataset) * num_samples} step samples failed and get no feedback (first error: "
+                      f"{collected.first_error})")
+    return collected.replace_in(dataset)
+
+
+class _FeedbackColumns:
+    """The :data:`FEEDBACK_COLUMNS` of ``rows`` rows being filled in, one reflection at a time."""
+
+    def __init__(self, rows: int, num_samples: int, max_feedback_chars: int):
+        self.max_feedback_chars = max_feedback_chars
+        self.values = {"feedback": [[""] * num_samples for _ in range(rows)],
+                       "feedback_raw": [[""] * num_samples for _ in range(rows)],
+                       "feedback_action": [[""] * num_samples for _ in range(rows)],
+                       "reflector_errors": [0] * rows, "optimal_actions": [[] for _ in range(rows)]}
+        self.first_error: str | None = None
+
+    def record(self, row: int, sample: int, reflection: Reflection) -> None:
+        text = reflection.feedback or ""
+        self.values["feedback"][row][sample] = cut_feedback(text, self.max_feedback_chars) if text else ""
+        self.values["feedback_raw"][row][sample] = (reflection.raw or "")[:MAX_RAW_CHARS]
+        self.values["feedback_action"][row][sample] = reflection.recommended_action or ""
+        self.values["reflector_errors"][row] += int(reflection.error is not None)
+        if reflection.optimal_actions and not self.values["optimal_actions"][row]:
+            self.values["optimal_actions"][row] = list(reflection.optimal_actions)
+        if reflection.error is not None and self.first_error is None:
+            self.first_error = reflection.error
+
+    def replace_in(self, dataset: datasets.Dataset) -> datasets.Dataset:
+        """``dataset`` with these columns (replacing any it has)."""
+        present = [c for c in FEEDBACK_COLUMNS if c in dataset.column_names]
+        out = dataset.remove_columns(present) if present else dataset
+        for name, feature in FEEDBACK_COLUMNS.items():
+            out = out.add_column(name, self.values[name], feature=feature)
+        return out

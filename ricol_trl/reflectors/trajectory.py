@@ -35,7 +35,7 @@ that what a reflector could infer from the text can be measured without a langua
 It never reads ``env_state``, the reset ``seed``, the planner of :mod:`ricol_trl.experts` or any
 other column the agent could not have seen; :meth:`BabyAITrajectoryReflector.step_input` (the
 cache key's input) is exactly what it reads. Its label accuracy against the privileged planner is
-measured by ``benchmarks/trajectory_reflector_accuracy.py`` (docs/reflectors.md).
+measured by ``benchmarks/signal/trajectory_reflector_accuracy.py`` (docs/reflectors.md).
 """
 
 from __future__ import annotations

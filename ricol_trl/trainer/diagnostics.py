@@ -19,8 +19,9 @@ import datasets
 import torch
 
 from ..losses import packed_action_logprobs
+from ..prompts import WindowedPrompter
 from ..reflectors import reflect_dataset
-from ..rollout import RandomPolicy, collect_rollouts
+from ..rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ..scoring import ActionScorer, ScoreMemo
 from ..trajectories import summarize
 
@@ -181,8 +182,9 @@ def agreement_states(args, reflector: Any, env: Any) -> datasets.Dataset:
     seeds = [args.eval_seed + AGREEMENT_SEED_OFFSET + i for i in range(episodes)]
     data = collect_rollouts(
         RandomPolicy(seed=args.seed), env, num_episodes=episodes, num_envs=min(episodes, 16), seeds=seeds,
-        history_window=args.history_window, max_episode_steps=args.max_episode_steps, env_kwargs=args.env_kwargs,
-        progress=False, max_env_failures=args.max_env_failures,
+        env_kwargs=args.env_kwargs, prompter=WindowedPrompter(args.history_window),
+        settings=RolloutSettings(max_episode_steps=args.max_episode_steps, max_env_failures=args.max_env_failures,
+                                 progress=False),
     )
     data = reflect_dataset(data, reflector, progress=False)
     by_episode: dict[str, list[int]] = {}

@@ -13,7 +13,7 @@ from accelerate.utils import DistributedType
 from transformers import set_seed
 from transformers.integrations import is_deepspeed_zero3_enabled
 
-from ..envs import make_env
+from ..envs import step_cap
 from ..iteration import FEEDBACK_COLUMN, Scorers
 from ..models import CHATML_TEMPLATE, check_model_path, load_model
 from ..scoring import ActionScorer, ScoreMemo, preferred_precision
@@ -180,10 +180,7 @@ def check_environments(args, env: Any, eval_env: Any, offline: bool) -> dict[str
     step_caps = {}
     for spec in schedule.env_specs(env) + schedule.env_specs(eval_env):
         if isinstance(spec, str):
-            made = make_env(spec, **(args.env_kwargs or {}))
-            step_caps[spec] = getattr(made, "max_steps", None)
-            if hasattr(made, "close"):
-                made.close()
+            step_caps[spec] = step_cap(spec, **(args.env_kwargs or {}))
     if args.advantage_estimator == "gigpo" and not offline:
         groups, kinds = args.episodes_per_iteration // args.group_size, max(len(schedule.env_specs(env)), 1)
         if groups < args.world_size or groups % (kinds * args.world_size if kinds > 1 else 1):

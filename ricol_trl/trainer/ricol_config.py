@@ -13,7 +13,7 @@ from transformers import TrainingArguments
 
 from ..advantages import GIGPO_MODES
 from ..losses import DISTILLATION_MODES, LOSS_TYPES
-from ..prompts import FEEDBACK_POSITIONS
+from ..prompts import DEFAULT_HISTORY_WINDOW, FEEDBACK_POSITIONS, check_history_window
 from ..ricl import GIGPO_ANCHORS
 from ..advantages import ESTIMATORS
 from ..reflectors.workers import WORKERS
@@ -51,7 +51,8 @@ class RICOLConfig(TrainingArguments):
         updates_per_iteration (`int` or `None`, defaults to `None`): when set, exactly this many
             optimizer steps per iteration instead of ``epochs_per_iteration`` passes
             (micro-batches cycle through shuffled passes over the rows).
-        history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt.
+        history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt
+            (the package's one default, :data:`ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).
             0 (the observation alone) is what learned on BabyAI with the default model: with past
             steps in the prompt the model copies its own earlier actions (docs/trainer.md).
         rollout_temperature (`float`, defaults to `1.0`): sampling temperature over the action set
@@ -253,7 +254,7 @@ class RICOLConfig(TrainingArguments):
     ``learning_rate=1e-3``, micro-batches of 8, one epoch per iteration) are the recipe measured to
     learn BabyAI goto with the default model (docs/trainer.md, "What learns"); one update's
     sweep of the learning rate, alpha and ``kl_coef`` is in the same page
-    (``benchmarks/update_sweep.py``).
+    (``benchmarks/learning/update_sweep.py``).
     """
 
     num_iterations: int = field(default=4, metadata={"help": "Outer RICOL iterations."})
@@ -261,7 +262,7 @@ class RICOLConfig(TrainingArguments):
     num_envs: int = field(default=8, metadata={"help": "Environments played side by side per process."})
     epochs_per_iteration: int = field(default=1, metadata={"help": "Passes over all of an iteration's rows."})
     updates_per_iteration: int | None = field(default=None, metadata={"help": "Fixed optimizer steps per iteration (None: epochs over all rows)."})
-    history_window: int = field(default=0, metadata={"help": "Past (observation, action) pairs in the prompt."})
+    history_window: int = field(default=DEFAULT_HISTORY_WINDOW, metadata={"help": "Past (observation, action) pairs in the prompt."})
     rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
     rollout_seed: int = field(default=0, metadata={"help": "Base reset seed of the training episodes."})
@@ -364,8 +365,7 @@ class RICOLConfig(TrainingArguments):
               f"eval_every_iterations must be an integer >= 0, got {self.eval_every_iterations!r}")
         check(isinstance(self.agreement_states, int) and self.agreement_states >= 0,
               f"agreement_states must be an integer >= 0, got {self.agreement_states!r}")
-        check(isinstance(self.history_window, int) and self.history_window >= 0,
-              f"history_window must be an integer >= 0, got {self.history_window!r}")
+        errors += _raised(check_history_window, self.history_window)   # the one check of prompts
         check(isinstance(self.max_env_failures, int) and self.max_env_failures >= 0,
               f"max_env_failures must be an integer >= 0, got {self.max_env_failures!r}")
         check(isinstance(self.eval_episodes, int) and self.eval_episodes >= 0,
@@ -494,3 +494,13 @@ class RICOLConfig(TrainingArguments):
 
 def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
+
+
+def _raised(check: Any, value: Any) -> list[str]:
+    """The message of the ``ValueError`` that ``check(value)`` raises, as a one-item list (empty
+    when it passes): a check of another module that raises, joined to the list of value errors."""
+    try:
+        check(value)
+    except ValueError as error:
+        return [str(error)]
+    return []

@@ -124,13 +124,25 @@ class _CheckpointSeal(TrainerCallback):
 
     def on_save(self, args, state, control, **kwargs):
         self.phase = "sealing"
-        self.trainer._seal_checkpoint(Path(args.output_dir) / f"checkpoint-{state.global_step}")
+        self.seal(args, Path(args.output_dir) / f"checkpoint-{state.global_step}")
         self.trainer.create_model_card()
         limit = args.sealed_save_total_limit
         if limit is not None and args.should_save:
             rotate_checkpoints(output_dir=str(args.output_dir), save_total_limit=limit,
                                best_model_checkpoint=state.best_model_checkpoint, use_mtime=True)
         self.phase = "idle"
+
+    def seal(self, args, folder: Path) -> None:
+        """Make the checkpoint just written durable and complete, on every process: each syncs its
+        own RNG file, then the main one seals the folder (:func:`storage.seal_checkpoint`)."""
+        if args.durable_saves and not args.should_save:
+            storage.sync_rng_state(folder, args.process_index)
+        self.trainer.accelerator.wait_for_everyone()   # every process's files are in the folder
+        if args.should_save:
+            if not folder.is_dir():   # saved elsewhere (a hyperparameter search's run folder)
+                warnings.warn(f"{folder} not found: the checkpoint just saved is not sealed")
+                return
+            storage.seal_checkpoint(folder, durable=args.durable_saves)
 
     def on_train_end(self, args, state, control, **kwargs):
         # the Trainer's own last deletion, which sees save_total_limit=None: with a limit of 1 and
@@ -260,14 +272,16 @@ class RICOLTrainer(Trainer):
 
     def _rollout(self, envs, seeds: list[int], greedy: bool, prefix: str, seed: int,
                  max_episode_steps: int | None) -> Rollout:
+        from .. import prompts, rollout
         with self.synced.phase():   # a process with no seeds still joins the others' forwards
             if not seeds:
                 return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
-            return run_rollouts(ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds),
-                                num_envs=self.args.num_envs, seeds=seeds, history_window=self.args.history_window, greedy=greedy,
-                                max_episode_steps=max_episode_steps, episode_id_prefix=prefix,
-                                env_kwargs=self.args.env_kwargs, progress=not self.args.disable_tqdm,
-                                max_env_failures=self.args.max_env_failures, stop_on_repeat=greedy)
+            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy, max_episode_steps=max_episode_steps,
+                                               max_env_failures=self.args.max_env_failures, episode_id_prefix=prefix,
+                                               progress=not self.args.disable_tqdm)
+            return run_rollouts(ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
+                                seeds=seeds, env_kwargs=self.args.env_kwargs,
+                                prompter=prompts.WindowedPrompter(self.args.history_window), settings=settings)
 
     def _build_iteration(self, iteration: int) -> Iteration:
         """Collect this process's rows of iteration ``iteration`` (its rollouts, or its share of
@@ -415,15 +429,10 @@ class RICOLTrainer(Trainer):
             self._start_iteration(*self._iteration_at(step))
         elif step >= self._iteration_end:
             self._start_iteration(self._buffer_iteration + 1, self._iteration_end)
-        if self._chunked_update():
+        plain = self.accelerator.distributed_type == DistributedType.NO and self.accelerator.scaler is None
+        if self._buffer and update.trains_in_chunks(self.args, plain):
             return self._chunked_training_step(model)
         return super().training_step(model, inputs, num_items_in_batch)
-
-    def _chunked_update(self) -> bool:
-        """Whether this step's micro-batch, of an iteration with trainable rows, is trained in
-        chunks (:func:`update.trains_in_chunks`)."""
-        plain = self.accelerator.distributed_type == DistributedType.NO and self.accelerator.scaler is None
-        return bool(self._buffer) and update.trains_in_chunks(self.args, plain)
 
     def _chunked_training_step(self, model) -> torch.Tensor:
         """One micro-batch of the target loss in chunks (:func:`update.chunked_target_backward`), its
@@ -461,8 +470,7 @@ class RICOLTrainer(Trainer):
                 loss = self.micro_batch_loss(model, self._next_rows())
                 if not torch.isfinite(loss):
                     self._skip_micro_batch()
-                    # synchronised, the backward must run through this micro-batch's forward
-                    loss = loss.nan_to_num(0.0, 0.0, 0.0) * 0.0 if self.synced.on else self.synced.zero_loss(model)
+                    loss = self.synced.zero_loss(model, instead_of=loss)
         return (loss, None) if return_outputs else loss
 
     def micro_batch_loss(self, model, rows: list[dict], vocabulary_teacher: list[torch.Tensor] | None = None) -> torch.Tensor:
@@ -594,15 +602,3 @@ class RICOLTrainer(Trainer):
         return reporting.upload_run(self.args.output_dir, self.hub_model_id, commit_message=commit_message, token=token,
                                     blocking=blocking, revision=revision or self.args.hub_revision,
                                     pending=getattr(self, "push_in_progress", None))   # a checkpoint's push
-
-    def _seal_checkpoint(self, folder: Path) -> None:
-        """Make the checkpoint just written durable and complete (on every process, from :class:`_CheckpointSeal`):
-        each syncs its own RNG file, then the main one seals the folder (:func:`storage.seal_checkpoint`)."""
-        if self.args.durable_saves and not self.args.should_save:
-            storage.sync_rng_state(folder, self.args.process_index)
-        self.accelerator.wait_for_everyone()   # every process's files are in the folder
-        if self.args.should_save:
-            if not folder.is_dir():   # saved elsewhere (a hyperparameter search's run folder)
-                warnings.warn(f"{folder} not found: the checkpoint just saved is not sealed")
-                return
-            storage.seal_checkpoint(folder, durable=self.args.durable_saves)

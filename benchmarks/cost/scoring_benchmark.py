@@ -15,8 +15,8 @@ Methods run in interleaved rounds and the median per method is reported, so the 
 one run under the same machine load. Results go to ``docs/benchmarks/scoring.json`` and a
 markdown table printed at the end (copied into ``docs/scoring.md``).
 
-    python benchmarks/scoring_benchmark.py              # default model, ~5 minutes on 2 cores
-    python benchmarks/scoring_benchmark.py --model tiny # smoke run
+    python benchmarks/cost/scoring_benchmark.py              # default model, ~5 minutes on 2 cores
+    python benchmarks/cost/scoring_benchmark.py --model tiny # smoke run
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ import time
 import torch
 
 from ricol_trl.models import load_model
-from ricol_trl.rollout import RandomPolicy, ScoringPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RandomPolicy, ScoringPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.scoring import ActionScorer, _decoder_and_head, encode_prompt
 
 
@@ -78,7 +79,8 @@ def main() -> None:
 
     model, tokenizer = load_model(None if args.model == "default" else args.model)
     # Real states: a random-policy rollout of BabyAI goto (diverse observations and histories).
-    states = collect_rollouts(RandomPolicy(seed=0), "babyai/goto", num_episodes=4, num_envs=4, seed=100, progress=False)
+    states = collect_rollouts(RandomPolicy(seed=0), "babyai/goto", num_episodes=4, num_envs=4, seed=100, prompter=WindowedPrompter(history_window=2),
+                              settings=RolloutSettings(progress=False))
     picked = states.shuffle(seed=0).select(range(args.states))
     prompts, actions = picked["prompt"], picked["actions"][0]
     lengths = [len(encode_prompt(tokenizer, p)) for p in prompts]
@@ -109,7 +111,8 @@ def main() -> None:
     def rollout_rate(policy) -> tuple[float, int]:
         start = time.perf_counter()
         ds = collect_rollouts(policy, "babyai/goto", num_episodes=args.rollout_episodes, num_envs=args.rollout_episodes,
-                              seed=200, greedy=True, progress=False, max_episode_steps=args.rollout_steps)
+                              seed=200, prompter=WindowedPrompter(history_window=2),
+                              settings=RolloutSettings(greedy=True, max_episode_steps=args.rollout_steps, progress=False))
         return len(ds) / (time.perf_counter() - start), len(ds)
 
     policy_rate, policy_steps = rollout_rate(ScoringPolicy(scorers["packed"]))

@@ -1,5 +1,5 @@
 """One iteration of the README main job's recipe on a GPU, per model: the update's tokens per second
-and the peak GPU memory (run by ``benchmarks/gpu_check.sh``).
+and the peak GPU memory (run by ``benchmarks/cost/gpu_check.sh``).
 
 For each model -- the default SmolLM2-135M-Instruct, then every one of :data:`CANDIDATES` (0.5-1.5B
 instruct models) found in the local Hugging Face cache, or those named with ``--models`` -- it
@@ -15,10 +15,10 @@ reports:
 * the iteration's phase times (rollout, reflection, scoring, update) and its rows.
 
 Nothing here runs in CI; on a machine without a GPU it refuses unless ``--device cpu`` (the smoke
-run: ``python benchmarks/gpu_check.py --device cpu --models tiny --episodes 2``).
+run: ``python benchmarks/cost/gpu_check.py --device cpu --models tiny --episodes 2``).
 
-    bash benchmarks/gpu_check.sh                         # ~3-8 minutes on one GPU
-    bash benchmarks/gpu_check.sh --models Qwen/Qwen2.5-1.5B-Instruct
+    bash benchmarks/cost/gpu_check.sh                         # ~3-8 minutes on one GPU
+    bash benchmarks/cost/gpu_check.sh --models Qwen/Qwen2.5-1.5B-Instruct
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: Checked for in the local cache (never downloaded) after the default model.
 CANDIDATES = ("Qwen/Qwen2.5-0.5B-Instruct", "Qwen/Qwen2.5-1.5B-Instruct", "HuggingFaceTB/SmolLM2-360M-Instruct",
               "HuggingFaceTB/SmolLM2-1.7B-Instruct", "meta-llama/Llama-3.2-1B-Instruct")

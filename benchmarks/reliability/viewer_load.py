@@ -8,7 +8,7 @@ the BabyAI agent in every copy, so that copies need pictures of their own. ``--r
 replaces the synthetic run by ``--rows`` rows of babyai/goto played by a uniform random policy on
 fresh seeds: every state distinct, the worst case for the picture budget.
 
-    python benchmarks/viewer_load.py outputs/goto_learning_search/ricol_reference-seed0 --rows 100000
+    python benchmarks/reliability/viewer_load.py outputs/goto_learning_search/ricol_reference-seed0 --rows 100000
 
 The :class:`Chromium` driver here (a small DevTools-protocol client on ``websockets``) is also
 what tests/test_viewer.py opens pages with.
@@ -233,12 +233,14 @@ def random_rollouts(rows: int, env: str = "babyai/goto", chunk: int = 200):
     seed (so every state, and its picture, is new)."""
     import datasets
 
-    from ricol_trl.rollout import RandomPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+
+    from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 
     parts, total, seed = [], 0, 100_000
     while total < rows:
-        part = collect_rollouts(RandomPolicy(seed=seed), env, num_episodes=chunk, num_envs=10, seed=seed,
-                                episode_id_prefix=f"s{seed}-", progress=False)
+        part = collect_rollouts(RandomPolicy(seed=seed), env, num_episodes=chunk, num_envs=10, seed=seed, prompter=WindowedPrompter(history_window=2),
+                                settings=RolloutSettings(episode_id_prefix=f"s{seed}-", progress=False))
         parts.append(part.remove_columns("prompt"))
         total, seed = total + len(part), seed + chunk
     return datasets.concatenate_datasets(parts)
@@ -289,5 +291,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
     main()

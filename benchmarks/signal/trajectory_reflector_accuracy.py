@@ -26,8 +26,8 @@ steps of one episode are not independent, so they are narrower than they should 
 The main tasks (goto, pickup) play 100 episodes each; the others (``--also``) fewer, at the same
 step cap. Pure Python, no model: a minute or two on one core.
 
-    python benchmarks/trajectory_reflector_accuracy.py
-    python benchmarks/trajectory_reflector_accuracy.py --episodes 20 --also "" --output /tmp/acc.json
+    python benchmarks/signal/trajectory_reflector_accuracy.py
+    python benchmarks/signal/trajectory_reflector_accuracy.py --episodes 20 --also "" --output /tmp/acc.json
 """
 
 from __future__ import annotations
@@ -42,10 +42,11 @@ from pathlib import Path
 from ricol_trl.experts.babyai import in_view
 from ricol_trl.reflectors import BabyAIHindsightReflector, BabyAITrajectoryReflector
 from ricol_trl.reflectors.trajectory import DIRECTIONS, READ_COLUMNS, dead_reckon
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import episodes, success_interval
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SEED = 400_000
 
 
@@ -74,7 +75,7 @@ def measure(env_id: str, num_episodes: int, max_steps: int, seed: int) -> dict:
     """Play, label and compare one task; return its figures."""
     started = time.perf_counter()
     data = collect_rollouts(RandomPolicy(seed=0), env_id, num_episodes=num_episodes, num_envs=10, seed=seed,
-                            max_episode_steps=max_steps, progress=False)
+                            prompter=WindowedPrompter(history_window=2), settings=RolloutSettings(max_episode_steps=max_steps, progress=False))
     played = time.perf_counter()
     table = data.to_list()
     groups = [[table[i] for i in rows] for rows in episodes(data).values()]
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"(95 % {result['accuracy']['interval'][0]:.1%}-{result['accuracy']['interval'][1]:.1%}), "
               f"pose errors {result['pose_errors']}", flush=True)
     summary = {
-        "command": "python benchmarks/trajectory_reflector_accuracy.py" + ("" if argv is None else " " + " ".join(argv)),
+        "command": "python benchmarks/signal/trajectory_reflector_accuracy.py" + ("" if argv is None else " " + " ".join(argv)),
         "reflector": repr(BabyAITrajectoryReflector()),
         "reference": "BabyAIHindsightReflector().optimal_actions(env_state) (shortest-path planner, true state)",
         "policy": "uniform random (RandomPolicy(seed=0)), 10 environments side by side",

@@ -21,9 +21,9 @@ is printed. Every cell covers the same N states, so N should be a multiple of th
 sizes. One intra-op thread by default: on a 2-core machine shared with other jobs a second
 thread mostly spins (a 500-token forward took 2.6 s on one thread and 7-11 s on two).
 
-    python benchmarks/update_cost.py                    # default model, 8 states: ~6 minutes on 2 busy cores
-    python benchmarks/update_cost.py --states 32        # ~25 minutes
-    python benchmarks/update_cost.py --model tiny       # smoke run (~1 minute)
+    python benchmarks/cost/update_cost.py                    # default model, 8 states: ~6 minutes on 2 busy cores
+    python benchmarks/cost/update_cost.py --states 32        # ~25 minutes
+    python benchmarks/cost/update_cost.py --model tiny       # smoke run (~1 minute)
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ import torch
 
 from ricol_trl.losses import packed_action_logprobs, target_loss
 from ricol_trl.models import load_model
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.scoring import ActionScorer, common_prefix_length, encode_prompt
 
 
@@ -48,8 +49,8 @@ def collect_states(tokenizer, scorer: ActionScorer, states: int, history_window:
     token ids."""
     episodes = 4
     data = collect_rollouts(RandomPolicy(seed=seed), "babyai/goto", num_episodes=episodes, num_envs=episodes,
-                            seed=seed, history_window=history_window, max_episode_steps=states // episodes + 2,
-                            progress=False)
+                            seed=seed, prompter=WindowedPrompter(history_window),
+                            settings=RolloutSettings(max_episode_steps=states // episodes + 2, progress=False))
     data = data.shuffle(seed=seed).select(range(min(states, len(data))))
     prompt_ids = [encode_prompt(tokenizer, p) for p in data["prompt"]]
     action_ids = [[scorer.completion_ids(a) for a in actions] for actions in data["actions"]]
@@ -156,7 +157,7 @@ def main() -> None:
         "lora": "r=8, alpha=16, all-linear",
         "torch_threads": torch.get_num_threads(),
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, torch {torch.__version__}",
-        "command": " ".join(["python benchmarks/update_cost.py", *sys.argv[1:]]),
+        "command": " ".join(["python benchmarks/cost/update_cost.py", *sys.argv[1:]]),
         "wall_seconds": time.perf_counter() - started,
         "results": results,
     }

@@ -13,8 +13,8 @@ reports the median and the best seconds per environment step (and the CPU's user
 seconds), the speedups of ``in_place`` over the others (of medians and of bests), and checks that
 every mode chose the same actions with the same log-probabilities (to float rounding).
 
-    python benchmarks/conversation_eval.py --threads 1 --episodes 2 --max-steps 24 --repeats 2
-    python benchmarks/conversation_eval.py --threads 1 --modes in_place,copy --episodes 4 --max-steps 64
+    python benchmarks/cost/conversation_eval.py --threads 1 --episodes 2 --max-steps 24 --repeats 2
+    python benchmarks/cost/conversation_eval.py --threads 1 --modes in_place,copy --episodes 4 --max-steps 64
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def main(argv=None) -> dict:
     seconds = {m: statistics.median(t) for m, t in times.items()}
     best = {m: min(t) for m, t in times.items()}
     result = {
-        "command": "python benchmarks/conversation_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python benchmarks/cost/conversation_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "args": vars(args), "torch_threads": torch.get_num_threads(), "env_steps": steps,
         "same_actions": same_actions, "max_logprob_difference": logprob_gap,
         "seconds": seconds, "best_seconds": best, "all_seconds": times,

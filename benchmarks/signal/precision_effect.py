@@ -22,8 +22,8 @@ precision:
   often pi's argmax changes (the held-out agreement's argmax reads exactly that);
 * seconds of each precision's scoring of the same states, and their ratio to fp32's.
 
-    python benchmarks/precision_effect.py                     # ~8 minutes on one core
-    python benchmarks/precision_effect.py --model tiny --episodes 2 --max-steps 4 --output /tmp/p.json
+    python benchmarks/signal/precision_effect.py                     # ~8 minutes on one core
+    python benchmarks/signal/precision_effect.py --model tiny --episodes 2 --max-steps 4 --output /tmp/p.json
 
 Writes ``--output`` (JSON: every figure, the command line, the machine's CPU flags for bf16).
 """
@@ -83,13 +83,15 @@ def main(argv=None) -> dict:
     from ricol_trl.models import load_model
     from ricol_trl.reflectors import BabyAIHindsightReflector, reflect_dataset
     from ricol_trl.ricl import score_with_feedback
-    from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+    from ricol_trl.rollout import ScoringPolicy, RolloutSettings, collect_rollouts
     from ricol_trl.scoring import ActionScorer, _cpu_flags
 
     model, tokenizer = load_model(None if args.model == "default" else args.model)
     policy = ScoringPolicy(model, tokenizer, temperature=1.0, precision="fp32", seed=args.seed)
     rows = collect_rollouts(policy, "babyai/goto", num_episodes=args.episodes, num_envs=args.episodes,
-                            seed=args.seed, max_episode_steps=args.max_steps, history_window=0, progress=False)
+                            seed=args.seed, prompter=WindowedPrompter(history_window=0),
+                            settings=RolloutSettings(max_episode_steps=args.max_steps, progress=False))
     rows = reflect_dataset(rows, BabyAIHindsightReflector(style="action", unseen="search"), progress=False)
     optimal = rows["optimal_actions"]
     actions = rows["actions"]

@@ -29,8 +29,8 @@ after each round. Reported: seconds per state of each phase and of the iteration
 in units of F, and the ratio of each RICOL variant to RWR (per round and the median). Writes
 ``docs/benchmarks/iteration_cost.json``.
 
-    python benchmarks/iteration_cost.py                   # ~20 minutes on 2 cores
-    python benchmarks/iteration_cost.py --model tiny --episodes 2 --max-steps 4 --repeats 1 --output /tmp/cost.json
+    python benchmarks/cost/iteration_cost.py                   # ~20 minutes on 2 cores
+    python benchmarks/cost/iteration_cost.py --model tiny --episodes 2 --max-steps 4 --repeats 1 --output /tmp/cost.json
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PHASES = ("time/rollout", "time/reflect", "time/score", "time/train")
 METHODS = ("ricol_reference", "ricol", "rwr", "ricol_reference_no_memo", "rwr_no_memo")
 
@@ -149,7 +149,7 @@ def main(argv=None) -> dict:
             ratios = [per_state_of(r, method) / per_state_of(r, "rwr") for r in rounds]
             summary[f"ratio_{method}_over_rwr"] = {"per_round": [round(x, 2) for x in ratios],
                                                    "median": round(statistics.median(ratios), 2)}
-    out = {"command": "python benchmarks/iteration_cost.py " + " ".join(
+    out = {"command": "python benchmarks/cost/iteration_cost.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "output"),
         "machine": platform.processor() or platform.machine(), "threads": args.threads, "rounds": rounds,
         "summary": summary}

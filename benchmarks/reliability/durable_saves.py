@@ -12,10 +12,10 @@ see the same disk and load:
 
 Reports the median seconds of each, the ratio durable / not, and the added seconds per iteration
 (one iteration save and one checkpoint) against the main job's iteration time (wall clock of
-``docs/benchmarks/main_job.json`` over its iterations). Writes ``docs/benchmarks/durable_saves.json``.
+``docs/benchmarks/readme_recipe_goto.json`` over its iterations). Writes ``docs/benchmarks/durable_saves.json``.
 
-    python benchmarks/durable_saves.py                       # ~1 minute
-    python benchmarks/durable_saves.py --rows outputs/goto_learning_search/ricol_reference-seed0/trajectories/iteration-0000/rows
+    python benchmarks/reliability/durable_saves.py                       # ~1 minute
+    python benchmarks/reliability/durable_saves.py --rows outputs/goto_learning_search/ricol_reference-seed0/trajectories/iteration-0000/rows
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _rows(path: str | None):
@@ -39,10 +39,12 @@ def _rows(path: str | None):
     if path:
         return datasets.load_from_disk(path), path
     from ricol_trl.reflectors import BabyAIHindsightReflector, reflect_dataset
-    from ricol_trl.rollout import RandomPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+    from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 
     data = collect_rollouts(RandomPolicy(seed=0), "babyai/goto", num_episodes=8, num_envs=8, seed=0,
-                            max_episode_steps=20, history_window=0, progress=False)
+                            prompter=WindowedPrompter(history_window=0),
+                            settings=RolloutSettings(max_episode_steps=20, progress=False))
     data = reflect_dataset(data, BabyAIHindsightReflector(unseen="search"), progress=False)
     k = [len(a) for a in data["actions"]]
     data = data.add_column("logprobs_base", [[-1.0] * n for n in k]).add_column("logprobs_icl", [[[-1.0] * n] for n in k])
@@ -101,12 +103,12 @@ def main() -> None:
         summary[kind] = {"seconds_off": round(off, 4), "seconds_on": round(on, 4), "ratio": round(on / off, 2),
                          "added_seconds": round(on - off, 4)}
     added = summary["iteration"]["added_seconds"] + summary["checkpoint"]["added_seconds"]
-    main_job = json.loads((ROOT / "docs" / "benchmarks" / "main_job.json").read_text())
+    main_job = json.loads((ROOT / "docs" / "benchmarks" / "readme_recipe_goto.json").read_text())
     iterations = len(main_job["summary"]["iterations"])
     per_iteration = main_job["wall_clock_seconds"] / iterations
     summary["added_seconds_per_iteration"] = round(added, 4)
     summary["fraction_of_a_main_job_iteration"] = round(added / per_iteration, 5)
-    out = {"command": "python benchmarks/durable_saves.py" + (f" --rows {args.rows}" if args.rows else ""),
+    out = {"command": "python benchmarks/reliability/durable_saves.py" + (f" --rows {args.rows}" if args.rows else ""),
            "rows": source, "n_rows": len(data), **sizes, "repeats": args.repeats, "machine": platform.processor() or platform.machine(),
            "filesystem_of": str(folder.parent), "summary": summary, "raw": times}
     Path(args.output).write_text(json.dumps(out, indent=2) + "\n")

@@ -36,8 +36,8 @@ figure records its own ``n``. Scores are cached by prompt text (no prompt is sco
 plain prompts of the model's own episodes are not scored again at all: their pi is the
 ``action_logprobs`` the policy sampled from (same scorer, temperature 1).
 
-    python benchmarks/icl_signal.py                          # default model, ~8 min on 2 shared cores
-    python benchmarks/icl_signal.py --model tiny --states 4 --grid-states 2 --episode-steps 4   # smoke
+    python benchmarks/signal/icl_signal.py                          # default model, ~8 min on 2 shared cores
+    python benchmarks/signal/icl_signal.py --model tiny --states 4 --grid-states 2 --episode-steps 4   # smoke
 
 Writes ``--output`` (JSON: every figure, the command line, state counts, seconds, per-state
 probabilities) and prints the markdown tables of ``docs/icl_signal.md``.
@@ -61,9 +61,9 @@ import torch
 
 from ricol_trl.advantages import ricl_target
 from ricol_trl.models import load_default_model, make_tiny_model
-from ricol_trl.prompts import FEEDBACK_POSITIONS, with_feedback
+from ricol_trl.prompts import FEEDBACK_POSITIONS, WindowedPrompter, with_feedback
 from ricol_trl.reflectors import BabyAIHindsightReflector
-from ricol_trl.rollout import RandomPolicy, ScoringPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, ScoringPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 
 ENV = "babyai/goto"
@@ -157,7 +157,8 @@ def wilson(hits: int, n: int) -> dict[str, float]:
 def _quiet_rollouts(policy, seeds: list[int], history_window: int, max_steps: int):
     with contextlib.redirect_stdout(io.StringIO()):  # minigrid prints while sampling levels
         ds = collect_rollouts(policy, ENV, num_episodes=len(seeds), num_envs=len(seeds), seeds=seeds,
-                              history_window=history_window, max_episode_steps=max_steps, progress=False)
+                              prompter=WindowedPrompter(history_window),
+                              settings=RolloutSettings(max_episode_steps=max_steps, progress=False))
     grouped: dict[int, list] = {}
     for row in ds.to_list():
         grouped.setdefault(int(row["seed"]), []).append(row)
@@ -508,7 +509,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             pairing[str(h)] = {"same_states_as_primary": same, "of": len(other)}
     elapsed["total"] = time.perf_counter() - t0
     results: dict[str, Any] = {
-        "command": " ".join(["python benchmarks/icl_signal.py", *(argv if argv is not None else sys.argv[1:])]),
+        "command": " ".join(["python benchmarks/signal/icl_signal.py", *(argv if argv is not None else sys.argv[1:])]),
         "model": args.model, "env": ENV,
         "settings": {k: v for k, v in vars(args).items() if k != "output"},
         "alphas": list(ALPHAS),

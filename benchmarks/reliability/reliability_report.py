@@ -7,8 +7,8 @@ the rows lost when every check of it passed) and prints the table: fault, how in
 tried, survived, rows lost. Writes docs/benchmarks/reliability.json and, with ``--write-doc``,
 replaces the table between the markers in docs/reliability.md.
 
-    python benchmarks/reliability_report.py --repeats 3 --write-doc   # ~25 minutes on 2 cores
-    python benchmarks/reliability_report.py --repeats 3 -k "power_loss" --write-doc   # only those tests
+    python benchmarks/reliability/reliability_report.py --repeats 3 --write-doc   # ~25 minutes on 2 cores
+    python benchmarks/reliability/reliability_report.py --repeats 3 -k "power_loss" --write-doc   # only those tests
 
 With ``-k`` only the selected tests run (pytest's ``-k``); their rows replace the same faults'
 rows of the existing JSON and new faults are added after them, the other rows are kept as they
@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "reliability.md"
 BEGIN, END = "<!-- reliability-table:begin -->", "<!-- reliability-table:end -->"
 
@@ -71,7 +71,7 @@ def main() -> None:
         entries = [json.loads(line) for line in report.read_text().splitlines()] if report.exists() else []
     summary = result.stdout.strip().splitlines()[-1] if result.stdout.strip() else result.stderr[-500:]
     rows = table(entries)
-    run = {"command": "python benchmarks/reliability_report.py --repeats " + str(args.repeats)
+    run = {"command": "python benchmarks/reliability/reliability_report.py --repeats " + str(args.repeats)
            + (f" -k {args.select!r}" if args.select else ""), "repeats": args.repeats, "pytest": summary,
            "seconds": round(seconds)}
     runs = [run]

@@ -23,8 +23,8 @@ prompt text (no prompt is ever scored twice, across parts, corridor sizes, N or 
    here", a recommendation of the same wrong action Y, a neutral sentence, the reflector's own two
    styles), the change of log pi of the named actions against the plain prompt.
 
-    python benchmarks/ricl_evidence.py                      # default model, ~12 min on 2 shared cores
-    python benchmarks/ricl_evidence.py --model tiny --seeds 2 --trajectories 1,10 \\
+    python benchmarks/signal/ricl_evidence.py                      # default model, ~12 min on 2 shared cores
+    python benchmarks/signal/ricl_evidence.py --model tiny --seeds 2 --trajectories 1,10 \\
         --babyai-episodes 2 --babyai-steps 4 --priming-states 3   # smoke run
 
 Writes ``--output`` (JSON with every figure) and ``--plot`` (PNG of part 1) and prints a summary
@@ -53,11 +53,11 @@ from ricol_trl.advantages import ricl_advantages
 from ricol_trl.envs.keydoor import KeyDoorEnv, success_reward_at, transition
 from ricol_trl.experts.keydoor import exact_values, state_distribution, uniform_policy
 from ricol_trl.models import load_model
-from ricol_trl.prompts import FEEDBACK_POSITIONS, build_messages, with_feedback
+from ricol_trl.prompts import FEEDBACK_POSITIONS, WindowedPrompter, build_messages, with_feedback
 from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
 from ricol_trl.experts.babyai import BABYAI_ACTIONS
 from ricol_trl.reflectors.babyai import PREFERENCE
-from ricol_trl.rollout import RandomPolicy, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.scoring import ActionScorer
 
 PARTS = ("keydoor", "babyai", "priming")
@@ -356,7 +356,8 @@ def babyai_episodes(episodes: int, steps: int, seed: int, history_window: int) -
     """Random-policy episodes of BabyAI goto (capped at ``steps``), rows grouped by episode."""
     with contextlib.redirect_stdout(io.StringIO()):  # minigrid prints while sampling levels
         ds = collect_rollouts(RandomPolicy(seed=seed), "babyai/goto", num_episodes=episodes, num_envs=episodes,
-                              seed=seed, max_episode_steps=steps, history_window=history_window, progress=False)
+                              seed=seed, prompter=WindowedPrompter(history_window),
+                              settings=RolloutSettings(max_episode_steps=steps, progress=False))
     grouped: dict[str, list] = {}
     for row in ds.to_list():
         grouped.setdefault(row["episode_id"], []).append(row)
@@ -726,7 +727,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     cs = CachedScorer(ActionScorer(model, tokenizer, batch_size=args.batch_size))
     elapsed = {"load_model": time.perf_counter() - t0}
     results: dict[str, Any] = {
-        "command": "python benchmarks/ricl_evidence.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python benchmarks/signal/ricl_evidence.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "model": args.model, "parts": parts,
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads",
     }

@@ -10,8 +10,8 @@ Every one of BALROG's 40 level ids is played with the rollout engine and scorer 
 Success rates are reported per family (the rows of docs/envs_babaisai.md) and written to
 ``docs/benchmarks/babaisai_zero_shot.json``.
 
-    python benchmarks/babaisai_zero_shot.py                  # ~10 minutes on 2 cores
-    python benchmarks/babaisai_zero_shot.py --model tiny     # smoke run
+    python benchmarks/learning/babaisai_zero_shot.py                  # ~10 minutes on 2 cores
+    python benchmarks/learning/babaisai_zero_shot.py --model tiny     # smoke run
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from collections import defaultdict
 
 from ricol_trl.envs.babaisai import ENV_IDS
 from ricol_trl.models import load_model
-from ricol_trl.rollout import RandomPolicy, ScoringPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RandomPolicy, ScoringPolicy, RolloutSettings, collect_rollouts
 from ricol_trl.trajectories import episodes
 
 
@@ -61,13 +62,13 @@ def main() -> None:
     start = time.perf_counter()
     n = len(ids) * args.episodes_per_id
     model_run = collect_rollouts(
-        ScoringPolicy(model, tokenizer), ids, num_episodes=n, num_envs=args.num_envs, greedy=True,
-        max_episode_steps=args.max_steps, seed=0,
+        ScoringPolicy(model, tokenizer), ids, num_episodes=n, num_envs=args.num_envs, seed=0, prompter=WindowedPrompter(history_window=2),
+        settings=RolloutSettings(greedy=True, max_episode_steps=args.max_steps),
     )
     model_seconds = time.perf_counter() - start
     random_run = collect_rollouts(
         RandomPolicy(seed=0), ids, num_episodes=len(ids) * args.random_episodes_per_id, num_envs=len(ids), seed=0,
-        progress=False,
+        prompter=WindowedPrompter(history_window=2), settings=RolloutSettings(progress=False),
     )
     model_families = success_by_family(model_run)
     random_families = success_by_family(random_run)

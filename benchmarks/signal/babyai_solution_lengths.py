@@ -6,7 +6,7 @@ out "the training cap is too short for the task" as the reason a task does not l
 optimal agent finishes within the cap, a training episode that does not is the policy's doing.
 No model runs; the seeds are a block of their own (default from 300,000).
 
-    python benchmarks/babyai_solution_lengths.py --episodes 200 --output docs/benchmarks/babyai_solution_lengths.json
+    python benchmarks/signal/babyai_solution_lengths.py --episodes 200 --output docs/benchmarks/babyai_solution_lengths.json
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import argparse
 import json
 import sys
 
-from ricol_trl.envs import make_env
+from ricol_trl.envs import make_env, step_cap
 from ricol_trl.envs.babyai import MAX_STEPS
 from ricol_trl.experts.babyai import plan_babyai
 
@@ -46,10 +46,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--training-cap", type=int, default=20, help="the recipes' training cap (max_episode_steps)")
     parser.add_argument("--output", default="")
     args = parser.parse_args(argv)
-    report = {"command": "python benchmarks/babyai_solution_lengths.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    report = {"command": "python benchmarks/signal/babyai_solution_lengths.py " + " ".join(argv if argv is not None else sys.argv[1:]),
               "seeds": [args.seed, args.seed + args.episodes - 1], "tasks": {}}
     for task in MAX_STEPS:
-        env_cap = make_env(f"babyai/{task}").max_steps
+        env_cap = step_cap(f"babyai/{task}")
         row = summary(solution_lengths(task, args.episodes, args.seed), {"training_cap": args.training_cap, "env_cap": env_cap})
         report["tasks"][task] = {"env_cap": env_cap, "training_cap": args.training_cap, **row}
         print(f"{task:>18}: median {row['median']:>2}, 90 % {row['p90']:>2}, max {row['max']:>2}; within the training cap "

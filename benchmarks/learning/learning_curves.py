@@ -1,6 +1,7 @@
-"""Learning on BabyAI goto: RICOL, the expert ceiling, RWR, Monte-Carlo, GiGPO, self-distillation and GRPO, same budget.
+"""Learning curves on any environment (BabyAI goto by default; ``--env``: any BabyAI task, key-door).
 
-Every RICOL-family method runs :class:`ricol_trl.RICOLTrainer` with the same default model
+RICOL, the expert ceiling, RWR, Monte-Carlo, GiGPO, self-distillation and GRPO, same budget. Every
+RICOL-family method runs :class:`ricol_trl.RICOLTrainer` with the same default model
 (SmolLM2-135M-Instruct), LoRA, training seeds, episodes per iteration, epochs over all rows and
 learning rate; only the estimator (and the loss it needs) differs:
 
@@ -35,11 +36,11 @@ adapter starts at zero), so it is measured once. Each (method, seed) run is save
 ends under ``--workdir/results/``, and a rerun skips the runs already there: the benchmark can be
 stopped and resumed, or split (``--methods``, ``--seeds``). ``--report`` only aggregates.
 
-    python benchmarks/goto_learning.py                                  # hours on 2 cores
-    python benchmarks/goto_learning.py --methods ricol,expert --seeds 0,1,2
-    python benchmarks/goto_learning.py --report                         # tables and plot only
-    python benchmarks/goto_learning.py --env keydoor --env-kwargs '{"start": "random"}' --workdir outputs/keydoor
-    python benchmarks/goto_learning.py --model tiny --iterations 1 --episodes 2 --eval-episodes 2 \\
+    python benchmarks/learning/learning_curves.py                                  # hours on 2 cores
+    python benchmarks/learning/learning_curves.py --methods ricol,expert --seeds 0,1,2
+    python benchmarks/learning/learning_curves.py --report                         # tables and plot only
+    python benchmarks/learning/learning_curves.py --env keydoor --env-kwargs '{"start": "random"}' --workdir outputs/keydoor
+    python benchmarks/learning/learning_curves.py --model tiny --iterations 1 --episodes 2 --eval-episodes 2 \\
         --seeds 0 --workdir /tmp/smoke --output /tmp/smoke/goto.json    # smoke run
 
 Writes ``--output`` (JSON: every run, the per-point means over seeds with intervals, env steps to
@@ -74,13 +75,12 @@ def _env_kwargs(args) -> dict:
 
 def step_cap(args) -> int:
     """The environment's own step cap (BabyAI goto: 64), at which every evaluation plays."""
-    from ricol_trl.envs import make_env
+    from ricol_trl.envs import step_cap as env_step_cap
 
-    env = make_env(args.env, **_env_kwargs(args))
-    try:
-        return int(env.max_steps)
-    finally:
-        env.close()
+    cap = env_step_cap(args.env, **_env_kwargs(args))
+    if cap is None:
+        raise SystemExit(f"{args.env} has no step cap (max_steps) to evaluate at")
+    return cap
 
 
 def expert_for(args):
@@ -100,7 +100,9 @@ def base_evaluation(args) -> dict:
     """The untrained model, greedy, on the evaluation seeds at the environment's own cap."""
     import torch
 
-    from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+
+    from ricol_trl.rollout import ScoringPolicy, RolloutSettings, collect_rollouts
     from ricol_trl.trajectories import summarize
 
     model, tokenizer = _load(args)
@@ -110,7 +112,8 @@ def base_evaluation(args) -> dict:
         data = collect_rollouts(policy, args.env, num_episodes=args.eval_episodes, num_envs=min(args.eval_episodes, 25),
                                 env_kwargs=_env_kwargs(args),
                                 seeds=[EVAL_SEED + i for i in range(args.eval_episodes)],
-                                history_window=args.history_window, greedy=True, progress=False, stop_on_repeat=True)
+                                prompter=WindowedPrompter(args.history_window),
+                                settings=RolloutSettings(greedy=True, stop_on_repeat=True, progress=False))
     summary = summarize(data)
     return {"success_rate": summary["success_rate"], "mean_return": summary["mean_return"],
             "mean_length": summary["mean_length"], "episodes": summary["episodes"],
@@ -422,7 +425,7 @@ def main(argv=None) -> dict:
     optimal = optimal_return(args)
     table = aggregate(base, runs, optimal, args.episodes)
     shown = sys.argv[1:] if argv is None else list(argv)
-    summary = {"command": "python benchmarks/goto_learning.py " + " ".join(shown), "args": vars(args),
+    summary = {"command": "python benchmarks/learning/learning_curves.py " + " ".join(shown), "args": vars(args),
                "untrained": base, "methods": table, "runs": runs,
                **({"optimal_mean_return": optimal} if optimal is not None else {})}
     os.makedirs(os.path.dirname(args.output) or ".", exist_ok=True)

@@ -13,8 +13,8 @@
    what 256 live environments, their prompts and the batched scoring add (``--smollm2`` measures
    the same with the default model; ``--wide-only`` runs only this, tiny model, for the test).
 
-    python benchmarks/soak.py                         # ~10 minutes on 2 cores
-    python benchmarks/soak.py --iterations 6 --envs 8 # smoke run
+    python benchmarks/reliability/soak.py                         # ~10 minutes on 2 cores
+    python benchmarks/reliability/soak.py --iterations 6 --envs 8 # smoke run
 
 Writes docs/benchmarks/soak.json (``--out``).
 """
@@ -30,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def rss_mib() -> float:
@@ -121,7 +121,8 @@ def soak(iterations: int, envs: int, warmup: int, save_every: int, max_steps: in
 WIDE_ROLLOUT = """
 import json, sys, threading, time, torch
 torch.set_num_threads(1)
-from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+from ricol_trl.prompts import WindowedPrompter
+from ricol_trl.rollout import RolloutSettings, ScoringPolicy, collect_rollouts
 from ricol_trl.models import load_model, make_tiny_model
 
 def rss():
@@ -129,7 +130,8 @@ def rss():
         return next(int(l.split()[1]) for l in handle if l.startswith("VmRSS:")) / 1024
 
 model, tokenizer = make_tiny_model() if sys.argv[1] == "tiny" else load_model(None)
-collect_rollouts(ScoringPolicy(model, tokenizer), "babyai/goto", num_episodes=4, num_envs=4, max_episode_steps=2, progress=False)
+collect_rollouts(ScoringPolicy(model, tokenizer), "babyai/goto", num_episodes=4, num_envs=4, prompter=WindowedPrompter(history_window=2),
+                 settings=RolloutSettings(max_episode_steps=2, progress=False))
 before, peak, running = rss(), [0.0], [True]
 
 def sample():   # the peak during the rollout (ru_maxrss would keep an earlier, unrelated peak)
@@ -141,7 +143,7 @@ sampler = threading.Thread(target=sample, daemon=True)
 sampler.start()
 started = time.perf_counter()
 data = collect_rollouts(ScoringPolicy(model, tokenizer), "babyai/goto", num_episodes=256, num_envs=256,
-                        max_episode_steps=3, progress=False)
+                        prompter=WindowedPrompter(history_window=2), settings=RolloutSettings(max_episode_steps=3, progress=False))
 seconds = time.perf_counter() - started
 running[0] = False
 sampler.join()

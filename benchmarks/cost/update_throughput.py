@@ -17,8 +17,8 @@ iteration's scoring). Reported: seconds per optimizer step, "row tokens" per sec
 the S*K prompt+action sequences the step trains on, identical for both: the useful work) and the
 tokens actually forwarded, and peak RSS; the ratio is the figure to read (the machine is noisy).
 
-    python benchmarks/update_throughput.py                  # ~10 minutes on 2 cores
-    python benchmarks/update_throughput.py --model tiny     # smoke run
+    python benchmarks/cost/update_throughput.py                  # ~10 minutes on 2 cores
+    python benchmarks/cost/update_throughput.py --model tiny     # smoke run
 """
 
 from __future__ import annotations
@@ -38,11 +38,12 @@ def build_rows(model_name: str, states: int, seed: int):
     """The benchmark's states as a reflected trajectory dataset plus the tokenised SFT rows."""
     from ricol_trl.models import load_model
     from ricol_trl.reflectors import BabyAIHindsightReflector, reflect_dataset
-    from ricol_trl.rollout import RandomPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+    from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
     from ricol_trl.scoring import completion_suffix, encode_prompt
 
-    data = collect_rollouts(RandomPolicy(seed=seed), "babyai/goto", num_episodes=8, num_envs=8, seed=seed,
-                            max_episode_steps=max(1, states // 4 + 1), progress=False)
+    data = collect_rollouts(RandomPolicy(seed=seed), "babyai/goto", num_episodes=8, num_envs=8, seed=seed, prompter=WindowedPrompter(history_window=2),
+                            settings=RolloutSettings(max_episode_steps=max(1, states // 4 + 1), progress=False))
     data = data.select(range(min(states, len(data))))
     data = reflect_dataset(data, BabyAIHindsightReflector(), progress=False)
     _, tokenizer = load_model(None if model_name == "default" else model_name)
@@ -164,7 +165,7 @@ def main() -> None:
         print(kind, json.dumps({k: v for k, v in results[kind].items() if k != "step_seconds"}))
     summary = {
         "model": args.model,
-        "command": "python benchmarks/update_throughput.py " + " ".join(sys.argv[1:]),
+        "command": "python benchmarks/cost/update_throughput.py " + " ".join(sys.argv[1:]),
         "results": results,
         "speedup_ricol_over_sft": results["sft"]["seconds_per_step"] / results["ricol"]["seconds_per_step"],
         "peak_rss_ratio_ricol_over_sft": results["ricol"]["peak_rss_mib"] / results["sft"]["peak_rss_mib"],

@@ -5,8 +5,8 @@ shortest win within its node budget, and every plan found is replayed in a fresh
 check that it wins. Results per level id (success rate, mean plan length, mean nodes expanded, time)
 go to a JSON file and a markdown table.
 
-    python benchmarks/babaisai_expert.py                      # seeds 0..19, default budget
-    python benchmarks/babaisai_expert.py --seeds 5 --ids goto_win make_win --workers 1
+    python benchmarks/signal/babaisai_expert.py                      # seeds 0..19, default budget
+    python benchmarks/signal/babaisai_expert.py --seeds 5 --ids goto_win make_win --workers 1
 
 Success means a plan proven shortest within the budget; "unproven" counts levels where the budget
 ran out after a (possibly longer than necessary) win had been found.
@@ -28,7 +28,7 @@ import numpy as np
 from ricol_trl.envs.babaisai import ENV_IDS, BabaIsAIEnv, generate_level
 from ricol_trl.experts.babaisai import DEFAULT_MAX_NODES, search
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def run_one(job: tuple[str, int, int]) -> dict:
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ids", nargs="*", default=None, help="level ids (default: all 40)")
     parser.add_argument("--max-nodes", type=int, default=DEFAULT_MAX_NODES, help="node budget per plan")
     parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
-    parser.add_argument("--json", default=str(ROOT / "docs" / "babaisai_expert.json"))
+    parser.add_argument("--json", default=str(ROOT / "docs" / "benchmarks" / "babaisai_expert.json"))
     parser.add_argument("--markdown", default=str(ROOT / "docs" / "babaisai_expert.md"))
     parser.add_argument("--from-json", default=None, help="only re-render the markdown from a results JSON")
     args = parser.parse_args(argv)
@@ -194,9 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     rows.sort(key=lambda r: (ENV_IDS.index(r["id"]), r["seed"]))
     summary = summarise(rows)
     families = summarise_families(rows)
-    command = "python benchmarks/babaisai_expert.py" + (" " + " ".join(argv) if argv else "")
+    command = "python benchmarks/signal/babaisai_expert.py" + (" " + " ".join(argv) if argv else "")
     if argv is None and len(sys.argv) > 1:
-        command = "python benchmarks/babaisai_expert.py " + " ".join(sys.argv[1:])
+        command = "python benchmarks/signal/babaisai_expert.py " + " ".join(sys.argv[1:])
     report = {
         "command": command,
         "max_nodes": args.max_nodes,

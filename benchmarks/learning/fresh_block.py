@@ -24,9 +24,9 @@ with ``--shard i/n``. The report gives, per condition, every seed's test success
 its seed-level 95 % t-interval (:func:`ricol_trl.trajectories.seed_interval`) beside the pooled
 Wilson interval, the held-out agreement before training, and the time of each run.
 
-    python benchmarks/fresh_block.py --shard 0/2 & python benchmarks/fresh_block.py --shard 1/2   # ~100 min on 2 cores
-    python benchmarks/fresh_block.py --report-only     # the table from what has finished
-    python benchmarks/fresh_block.py --model tiny --seeds 0,1 --episodes 2 --conditions fp32 --workdir /tmp/fb   # smoke
+    python benchmarks/learning/fresh_block.py --shard 0/2 & python benchmarks/learning/fresh_block.py --shard 1/2   # ~100 min on 2 cores
+    python benchmarks/learning/fresh_block.py --report-only     # the table from what has finished
+    python benchmarks/learning/fresh_block.py --model tiny --seeds 0,1 --episodes 2 --conditions fp32 --workdir /tmp/fb   # smoke
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONDITIONS = {
     "fp32": ({"RICOL_TRL_PRECISION": "fp32"}, []),
     "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, []),
@@ -123,7 +123,7 @@ def report(args) -> dict:
     result = {
         "config": args.config, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
         "validation_block": [100_000, 100_099], "training_seeds": "rollout_seed = 10000 * seed",
-        "command": "python benchmarks/fresh_block.py " + " ".join(args.argv), "note": args.note, "conditions": table,
+        "command": "python benchmarks/learning/fresh_block.py " + " ".join(args.argv), "note": args.note, "conditions": table,
     }
     if args.output:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)

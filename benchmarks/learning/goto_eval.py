@@ -7,8 +7,8 @@ played to goto's own 64-step cap with the observation-only prompt (``history_win
   the outcome playing it out would give);
 * sampled at temperature 1 over the action set, as the training rollouts act.
 
-    python benchmarks/goto_eval.py outputs/train_babyai_goto --output docs/benchmarks/goto_eval_main_job.json
-    python benchmarks/goto_eval.py none --output docs/benchmarks/goto_eval_untrained.json
+    python benchmarks/learning/goto_eval.py outputs/train_babyai_goto --output docs/benchmarks/goto_eval_readme_recipe.json
+    python benchmarks/learning/goto_eval.py none --output docs/benchmarks/goto_eval_untrained.json
 
 Prints and writes both summaries with their 95 % Wilson intervals.
 """
@@ -32,7 +32,8 @@ def main(argv=None) -> dict:
     import torch
 
     from ricol_trl.models import load_model
-    from ricol_trl.rollout import ScoringPolicy, collect_rollouts
+    from ricol_trl.prompts import WindowedPrompter
+    from ricol_trl.rollout import ScoringPolicy, RolloutSettings, collect_rollouts
     from ricol_trl.trajectories import success_interval, summarize
 
     model, tokenizer = load_model(None if args.model == "default" else args.model)
@@ -46,8 +47,10 @@ def main(argv=None) -> dict:
         policy = ScoringPolicy(model, tokenizer, temperature=1.0, seed=0)
         with torch.no_grad():
             data = collect_rollouts(policy, "babyai/goto", num_episodes=args.episodes, num_envs=min(args.episodes, 25),
-                                    seeds=[100_000 + i for i in range(args.episodes)], history_window=args.history_window,
-                                    greedy=mode == "greedy", progress=False, stop_on_repeat=mode == "greedy")
+                                    seeds=[100_000 + i for i in range(args.episodes)],
+                                    prompter=WindowedPrompter(args.history_window),
+                                    settings=RolloutSettings(greedy=mode == "greedy", stop_on_repeat=mode == "greedy",
+                                                             progress=False))
         summary = summarize(data)
         summary["interval"] = list(success_interval(summary["success_rate"], summary["episodes"]))
         summary["seconds"] = time.perf_counter() - started

@@ -22,9 +22,9 @@ one epoch, micro-batches of 8, ``icl_scorer="reference"``) and reports, after it
 ``beta`` is not swept: with the target loss pi* ∝ pi exp(alpha A / beta) and A = beta (rho +
 log Z), so beta cancels from the target (it scales only the ``advantage`` column).
 
-    python benchmarks/update_sweep.py --rows outputs/goto_learning_search/ricol_reference-seed0/trajectories/iteration-0000/rows
-    python benchmarks/update_sweep.py --points base,lr=3e-4 --eval-episodes 50
-    python benchmarks/update_sweep.py --model tiny --episodes 2 --agreement-states 4 --workdir /tmp/sweep \\
+    python benchmarks/learning/update_sweep.py --rows outputs/goto_learning_search/ricol_reference-seed0/trajectories/iteration-0000/rows
+    python benchmarks/learning/update_sweep.py --points base,lr=3e-4 --eval-episodes 50
+    python benchmarks/learning/update_sweep.py --model tiny --episodes 2 --agreement-states 4 --workdir /tmp/sweep \\
         --output /tmp/sweep/sweep.json --points base,alpha=0.5          # smoke run
 
 Each point is saved under ``--workdir/results/`` as soon as it ends and a rerun skips it, so the
@@ -206,7 +206,7 @@ def main(argv=None) -> dict:
             print(point, json.dumps(result), flush=True)
         results.append(result)
     shown = sys.argv[1:] if argv is None else list(argv)
-    summary = {"command": "python benchmarks/update_sweep.py " + " ".join(shown), "args": vars(args),
+    summary = {"command": "python benchmarks/learning/update_sweep.py " + " ".join(shown), "args": vars(args),
                "rows": rows_path, "base": BASE, "points": results}
     os.makedirs(os.path.dirname(args.output) or ".", exist_ok=True)
     with open(args.output, "w") as handle:

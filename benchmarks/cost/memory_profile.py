@@ -10,8 +10,8 @@ optimizer steps), ``evaluation`` (greedy episodes), ``agreement`` (the held-out 
 started, its peak, and the peak's growth over the RSS at its start; and the process's peak
 (``VmHWM``, what ``/usr/bin/time -v`` calls maximum resident set size).
 
-    python benchmarks/memory_profile.py --output docs/benchmarks/memory_profile.json
-    python benchmarks/memory_profile.py -- --num_iterations 1 --eval_episodes 2     # a short look
+    python benchmarks/cost/memory_profile.py --output docs/benchmarks/memory_profile.json
+    python benchmarks/cost/memory_profile.py -- --num_iterations 1 --eval_episodes 2     # a short look
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PHASES = ("load", "rollout", "reflect", "scoring", "update", "optimizer", "fit", "evaluation", "agreement",
           "checkpoint", "save", "plot", "other")
 
@@ -116,7 +116,7 @@ def main(argv=None) -> dict:
         summary = cli.run_train(["--config", args.config, "--output_dir", args.output_dir, *passed])
         memory.stack[0] = "other"
     result = {
-        "command": "python benchmarks/memory_profile.py " + " ".join(argv),
+        "command": "python benchmarks/cost/memory_profile.py " + " ".join(argv),
         "seconds": time.perf_counter() - started,
         "peak_rss_mib": status_kib("VmHWM") / 1024,
         "phases": {name: {k: round(v, 1) for k, v in memory.phases[name].items()} | {
