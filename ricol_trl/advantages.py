@@ -244,7 +244,7 @@ def ricl_target(
         alpha: ``>= 0``; ``alpha = 0`` returns pi, ``alpha = 1`` returns pi' (the trust region
             ``[0, 1]`` interpolates geometrically between them). ``alpha > 1`` steps further
             along the same advantage, ``pi exp(alpha A_hat / beta)``: a sharper target than pi'
-            when the in-context shift is small (docs/trainer.md, "What learns").
+            when the in-context shift is small.
         return_log: return ``log pi*`` instead of the probabilities.
         renormalise: accept unnormalised rows, as in :func:`ricl_advantages`.
 
@@ -290,7 +290,7 @@ def tilted_target(logp_policy: Any, advantages: Any, alpha: float, beta: float =
 
 
 def expert_target(optimal_actions: Sequence[Sequence[str]], action_sets: Sequence[Sequence[str]]) -> list[list[float]]:
-    """The expert-distillation target (the ceiling RICOL is measured against)::
+    """The expert-distillation target::
 
         pi*(a|x) = 1[a in O(x)] / |O(x)|        O(x) = the planner's optimal actions at x
 

@@ -13,8 +13,8 @@ apply that rule in the order that makes a save all-or-nothing across a power los
 3. ``os.replace`` to the final name;
 4. fsync the folder that holds the final name (and its parent, which may be new as well).
 
-What the trainer saves this way (iteration rows, metrics, checkpoints, the reflection cache once
-per iteration) and what it costs is in docs/reliability.md.
+The trainer saves this way its iteration rows, metrics, checkpoints and, once per iteration, the
+reflection cache.
 """
 
 from __future__ import annotations

@@ -72,11 +72,8 @@ def play_conversations(model, tokenizer, env_id: str, seeds: Sequence[int], max_
     70 on BabyAI: the observation turn and the action continuations) and copies nothing it holds;
     pass ``scorer`` to score otherwise.
 
-    Cost: a step's forward is compute-bound -- its new tokens through every layer, and their
-    attention over the whole conversation so far, which grows with the episode. SmolLM2-135M in
-    fp32 on one CPU core takes about 0.6-0.8 s per step at 64-step episodes (0.3-0.4 s of it the
-    new tokens' matrix products), the same with ``conversation_cache="copy"`` to a few percent,
-    and several times more with no kept caches (docs/scoring.md, "Growing conversations").
+    Cost: a step's forward runs its new tokens through every layer, with attention over the whole
+    conversation so far, which grows with the episode.
 
     Returns per episode, in the order of ``seeds``: ``prompt_ids``, ``completion_ids``,
     ``env_mask`` (1 on action tokens), ``logprobs`` (of the sampled action tokens; 0 on

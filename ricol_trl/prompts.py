@@ -54,9 +54,8 @@ __all__ = [
 FEEDBACK_POSITIONS = ("after_observation", "before_observation", "system")
 DEFAULT_QUESTION = "What is your next action? Answer with one of the actions only."
 FEEDBACK_HEADER = "Feedback on this situation, from hindsight:"
-#: Past (observation, action) pairs in a prompt unless told otherwise: none. With past steps in the
-#: prompt the default model copies its own earlier actions (docs/trainer.md, "What learns"); the
-#: paper's BabyAI prompts show 2. The default of :func:`build_messages`, :class:`WindowedPrompter`,
+#: Past (observation, action) pairs in a prompt unless told otherwise: none (the paper's BabyAI
+#: prompts show 2). The default of :func:`build_messages`, :class:`WindowedPrompter`,
 #: :func:`~ricol_trl.rollout.run_rollouts`, ``RICOLConfig.history_window`` and ``ricol-trl eval``.
 DEFAULT_HISTORY_WINDOW = 0
 

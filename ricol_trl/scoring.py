@@ -390,9 +390,8 @@ def preferred_precision(device: str | torch.device | None = None) -> str:
     hardware. Any other value raises ``ValueError``.
 
     By hardware: a CUDA device with bf16 support, or a CPU with AVX512-BF16 or AMX-BF16 (read from
-    ``/proc/cpuinfo``), gets ``"bf16"``. Any other CPU gets ``"fp32"``: there bf16 is emulated
-    and much slower (measured on an AMD EPYC with AVX2 only: a SmolLM2-135M forward over 500
-    tokens takes 5.6 s in bf16 against 0.92 s in fp32; see docs/trainer.md).
+    ``/proc/cpuinfo``), gets ``"bf16"``. Any other CPU gets ``"fp32"``: there bf16 is emulated,
+    several times slower than fp32.
     """
     forced = os.environ.get(PRECISION_ENV, "").strip().lower()
     if forced in PRECISIONS:

@@ -244,8 +244,7 @@ class BabyAIHindsightReflector(ScriptedReflector):
         style: ``"brief"`` (default) only names the best action and what it does, never the
             action taken; ``"action"`` names the best action and nothing else (``"'go forward'
             is the best action here."``); ``"recommend"`` judges the action taken and names the
-            best one with the reason. How each phrasing moves the default model, and why
-            ``brief`` is the default and ``action`` the main job's: docs/reflectors.md.
+            best one with the reason.
         unseen: what to recommend while no object of the current subgoal is in the agent's view
             (:func:`in_view`, minigrid's own visibility). ``"plan"`` (default): the planner's
             optimal actions, which then depend on what the agent cannot see (whether the target
@@ -255,7 +254,7 @@ class BabyAIHindsightReflector(ScriptedReflector):
             single room, turning one way brings the object into view within three turns.
             ``optimal_actions`` is then ``["turn left"]`` too (the ``expert`` estimator's
             target). Suited to single-room levels (goto, pickup, putnext): turning never leaves
-            a room. Measured on goto in docs/trainer.md.
+            a room.
         max_states: search budget per state.
         cache_size: how many analysed states to remember (episodes revisit states).
 

@@ -34,8 +34,7 @@ that what a reflector could infer from the text can be measured without a langua
 
 It never reads ``env_state``, the reset ``seed``, the planner of :mod:`ricol_trl.experts` or any
 other column the agent could not have seen; :meth:`BabyAITrajectoryReflector.step_input` (the
-cache key's input) is exactly what it reads. Its label accuracy against the privileged planner is
-measured by ``benchmarks/signal/trajectory_reflector_accuracy.py`` (docs/reflectors.md).
+cache key's input) is exactly what it reads.
 """
 
 from __future__ import annotations
@@ -550,8 +549,7 @@ class BabyAITrajectoryReflector(Reflector):
 
     Known gaps: the search walks around objects it does not need in hand, where the planner may
     move them (the object to put another next to, toward it; a goto target, toward the object to
-    pick up first) -- all of its measured disagreements with the planner on putnext and
-    pick_up_seq_go_to; a sequence mission whose first part was done before ``t`` and undone (the
+    pick up first); a sequence mission whose first part was done before ``t`` and undone (the
     object picked up, then dropped) is planned from its first part again; walls are known only
     where a scan reached them, so a target against an unseen wall may be approached from the
     wall's side.

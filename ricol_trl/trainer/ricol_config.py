@@ -53,8 +53,7 @@ class RICOLConfig(TrainingArguments):
             (micro-batches cycle through shuffled passes over the rows).
         history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt
             (the package's one default, :data:`ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).
-            0 (the observation alone) is what learned on BabyAI with the default model: with past
-            steps in the prompt the model copies its own earlier actions (docs/trainer.md).
+            0: the observation alone.
         rollout_temperature (`float`, defaults to `1.0`): sampling temperature over the action set
             while collecting; also the temperature of pi in the loss.
         max_episode_steps (`int` or `None`, defaults to `None`): optional cap on the length of the
@@ -88,11 +87,10 @@ class RICOLConfig(TrainingArguments):
             ``"policy"`` (the paper's RICL): pi and pi' are the current policy pi_k without and
             with feedback, and pi* ∝ pi_k^(1-alpha) pi'_k^alpha. ``"reference"``: the
             adapter-disabled base model is a frozen in-context critic: A = beta (rho + log Z) is
-            measured with it, and pi* ∝ pi_k exp(alpha A / beta). For a small model whose reaction
-            to feedback does not survive fine-tuning (SmolLM2-135M: after one update, feedback
-            lowers the recommended action; docs/trainer.md, "What learns"). Needs adapters.
-            ``"auto"``: ``"reference"`` for ``loss_type="target"`` on adapters (what learned with
-            the default model), ``"policy"`` otherwise (the trainer's :attr:`icl_scorer`).
+            measured with it, and pi* ∝ pi_k exp(alpha A / beta): for a model whose reaction to
+            feedback does not survive fine-tuning. Needs adapters. ``"auto"``: ``"reference"`` for
+            ``loss_type="target"`` on adapters, ``"policy"`` otherwise (the trainer's
+            :attr:`icl_scorer`).
         num_feedback_samples (`int`, defaults to `1`): reflector samples per state; advantages
             are averaged over them.
         max_feedback_chars (`int`, defaults to `300`): the longest feedback inserted into a prompt,
@@ -141,9 +139,8 @@ class RICOLConfig(TrainingArguments):
         update_chunk_size (`int`, defaults to `0`): ``loss_type="target"``: states per forward and
             backward inside a micro-batch (:func:`ricol_trl.losses.target_loss_backward`): the
             micro-batch's shared prefix runs once, its states in chunks of this size, and the
-            gradient is the one pass's (to float rounding) for less memory and a little more time
-            (one micro-batch of 8 states of the README main job: 2.0 GB of resident growth at 2
-            against 3.1-3.5 GB in one pass, 6-17 % slower; docs/trainer.md). ``0`` (default) runs
+            gradient is the one pass's (to float rounding) for less memory and a little more time.
+            ``0`` (default) runs
             the micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
             micro-batch runs in one pass.
 
@@ -251,10 +248,8 @@ class RICOLConfig(TrainingArguments):
     ``save_strategy="no"``, ``ddp_find_unused_parameters=False``.
 
     The learning defaults (``history_window=0``, ``alpha=1``, ``icl_scorer="auto"``,
-    ``learning_rate=1e-3``, micro-batches of 8, one epoch per iteration) are the recipe measured to
-    learn BabyAI goto with the default model (docs/trainer.md, "What learns"); one update's
-    sweep of the learning rate, alpha and ``kl_coef`` is in the same page
-    (``benchmarks/learning/update_sweep.py``).
+    ``learning_rate=1e-3``, micro-batches of 8, one epoch per iteration) are those of
+    ``examples/train_babyai_goto.yaml``.
     """
 
     num_iterations: int = field(default=4, metadata={"help": "Outer RICOL iterations."})
