@@ -186,3 +186,27 @@ def test_babyai_solution_lengths_measures_every_task_against_both_caps(tmp_path)
         assert row["episodes"] == 3 and row["unsolved_by_planner"] == 0
         assert 1 <= row["median"] <= row["max"] <= row["env_cap"]   # every mission takes at least one action
         assert 0.0 <= row["within_training_cap"] <= row["within_env_cap"] == 1.0
+
+
+def test_target_label_mass_reads_what_pi_star_puts_on_the_named_action():
+    import math
+
+    import datasets
+
+    bench = load_benchmark("signal/target_label_mass")
+    actions = ["turn left", "turn right", "go forward"]
+    rows = datasets.Dataset.from_list([
+        # named "go forward": pi_k 0.1 -> pi* 0.7, its argmax
+        {"actions": actions, "feedback_action": ["go forward"], "train_weights": [0.2, 0.1, 0.7],
+         "logprobs_policy": [math.log(0.6), math.log(0.3), math.log(0.1)]},
+        # named "turn left": pi_k 0.2 -> pi* 0.3, not its argmax
+        {"actions": actions, "feedback_action": ["turn left"], "train_weights": [0.3, 0.6, 0.1],
+         "logprobs_policy": [math.log(0.2), math.log(0.7), math.log(0.1)]},
+        {"actions": actions, "feedback_action": [""], "train_weights": [0.2, 0.3, 0.5],   # no label
+         "logprobs_policy": [math.log(0.2), math.log(0.3), math.log(0.5)]},
+    ])
+    mass = bench.iteration_mass(rows)
+    assert (mass["rows"], mass["labelled"], mass["unlabelled"]) == (3, 2, 1)
+    assert mass["by_label"]["go forward"] == {"n": 1, "policy_mass": 0.1, "target_mass": 0.7, "target_argmax_is_label": 1.0}
+    assert mass["by_label"]["turn left"]["target_argmax_is_label"] == 0.0
+    assert mass["target_mass_on_label"] == 0.5 and mass["target_argmax_is_label"] == 0.5

@@ -1,0 +1,82 @@
+"""How much of RICOL's target pi* lands on the action the reflector named, from a run's saved rows.
+
+For each labelled row of each saved iteration (a row whose reflection names an action,
+``feedback_action``), it reads pi_k's probability of the named action (``logprobs_policy``, what
+the policy gave it when it acted) and pi*'s (``train_weights``, the target the update trains
+toward), and whether the named action is pi*'s argmax; per iteration and per named action.
+Plain distillation of the labels (``advantage_estimator="labels"``) puts all of pi* on the named
+action by construction; RICOL's pi* = pi_k exp(alpha A / beta) puts there what the in-context
+critic's shift adds to pi_k. Nothing is run: it reads the rows ``fresh_block.py`` training saved.
+
+    python benchmarks/signal/target_label_mass.py --runs outputs/fresh_block_trajectory/bf16 --seeds 0,1,2,3,4 \\
+        --output docs/benchmarks/goto_trajectory_target_label_mass.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import datasets
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def iteration_mass(rows: datasets.Dataset) -> dict:
+    """The mass summary of one iteration's rows (see the module docstring)."""
+    by_label = defaultdict(lambda: {"n": 0, "policy": 0.0, "target": 0.0, "argmax": 0})
+    unlabelled = 0
+    for row in rows.select_columns(["actions", "feedback_action", "train_weights", "logprobs_policy"]):
+        label = row["feedback_action"][0] if row["feedback_action"] else ""
+        if not label:
+            unlabelled += 1
+            continue
+        k = row["actions"].index(label)
+        weights = row["train_weights"]
+        entry = by_label[label]
+        entry["n"] += 1
+        entry["policy"] += math.exp(row["logprobs_policy"][k])
+        entry["target"] += weights[k]
+        entry["argmax"] += int(max(range(len(weights)), key=weights.__getitem__) == k)
+    labelled = sum(e["n"] for e in by_label.values())
+
+    def mean(key: str, entries) -> float:
+        entries = list(entries)
+        return round(sum(e[key] for e in entries) / max(sum(e["n"] for e in entries), 1), 3)
+
+    return {"rows": len(rows), "labelled": labelled, "unlabelled": unlabelled,
+            "policy_mass_on_label": mean("policy", by_label.values()),
+            "target_mass_on_label": mean("target", by_label.values()),
+            "target_argmax_is_label": mean("argmax", by_label.values()),
+            "by_label": {label: {"n": e["n"], "policy_mass": mean("policy", [e]), "target_mass": mean("target", [e]),
+                                 "target_argmax_is_label": mean("argmax", [e])} for label, e in sorted(by_label.items())}}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", required=True, help="folder holding seed<N>/trajectories/iteration-XXXX/rows")
+    parser.add_argument("--seeds", default="0,1,2,3,4")
+    parser.add_argument("--output", default=None)
+    args = parser.parse_args()
+    report = {"command": "python benchmarks/signal/target_label_mass.py " + " ".join(sys.argv[1:]), "runs": args.runs,
+              "seeds": {}}
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        folders = sorted((Path(args.runs) / f"seed{seed}" / "trajectories").glob("iteration-*"))
+        if not folders:
+            raise SystemExit(f"target_label_mass: no saved iterations under {Path(args.runs) / f'seed{seed}'}")
+        report["seeds"][seed] = [iteration_mass(datasets.load_from_disk(str(f / "rows"))) for f in folders]
+        for i, it in enumerate(report["seeds"][seed]):
+            labels = ", ".join(f"{a}: pi_k {v['policy_mass']:.2f} -> pi* {v['target_mass']:.2f} (argmax {v['target_argmax_is_label']:.0%})"
+                               for a, v in it["by_label"].items())
+            print(f"seed {seed} iteration {i}: {it['labelled']} labelled rows; {labels}")
+    if args.output:
+        Path(args.output).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
