@@ -139,6 +139,23 @@ def test_a_step_before_the_target_came_into_view_is_labelled_from_the_later_sigh
     assert "not seen" in json.loads(fourth.raw)["reason"]
 
 
+def test_unseen_search_says_turn_left_where_the_steps_own_view_shows_no_target():
+    rows = _episode("go to the red ball", HINDSIGHT, HINDSIGHT_FINAL)
+    hindsight = BabyAITrajectoryReflector().reflect([rows])[0]
+    searching = make_reflector("trajectory", "babyai/goto", unseen="search").reflect([rows])[0]
+    for t, (plain, search) in enumerate(zip(hindsight, searching)):
+        if parse_observation(rows[t]["observation"]).objects:   # the ball in view: the same label
+            assert (search.recommended_action, search.feedback) == (plain.recommended_action, plain.feedback)
+        else:   # out of this step's view: the observation decides, not the later sighting
+            assert search.recommended_action == "turn left" and search.optimal_actions == ["turn left"]
+            assert search.feedback == "'turn left' is the best action here."
+    # step 1 turned right toward the ball seen later: hindsight labels that, search does not
+    assert hindsight[1].recommended_action == "turn right" and searching[1].recommended_action == "turn left"
+    # step 3 never sees the ball from then on: no feedback with hindsight, the search rule with search
+    assert hindsight[3].feedback is None and searching[3].recommended_action == "turn left"
+    assert BabyAITrajectoryReflector(unseen="search").fingerprint() != BabyAITrajectoryReflector().fingerprint()
+
+
 def test_a_blocked_forward_does_not_advance_the_pose():
     # facing a wall 1 step ahead, "go forward" bumps; then a right turn shows the ball 2 steps right
     blocked = "a wall 1 step forward\na wall 3 steps left"
@@ -265,7 +282,7 @@ def test_make_reflector_names_the_right_classes():
     ("trajectory", "keydoor", {}, "BabyAI-Text episodes only"),
     ("trajectory", "babaisai/goto_win", {}, "BabyAI-Text episodes only"),
     ("trajectory", "babyai/goto", {"style": "brief"}, "single phrasing"),
-    ("trajectory", "babyai/goto", {"unseen": "search"}, "BabyAI expert only"),
+    ("trajectory", "babyai/goto", {"unseen": "plan"}, "unseen must be one of"),
     ("trajectory", "babyai/goto", {"colour": "red"}, "unexpected keyword"),
     ("expert", "minihack/room", {}, "no scripted expert"),
     ("expert", "babaisai/goto_win", {"style": "brief"}, "single phrasing"),

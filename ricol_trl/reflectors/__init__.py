@@ -107,8 +107,8 @@ def make_reflector(name: str, env_id: str, **options: Any) -> Reflector:
       ``style`` sets the phrasing (not for BabaIsAI, which has one), ``unseen`` the BabyAI
       expert's rule for targets out of view.
     * ``"trajectory"``: :class:`BabyAITrajectoryReflector`, from the episode's text alone
-      (``babyai/*`` only). Its one phrasing is the expert's ``"action"`` style; it has no
-      ``unseen`` rule (a target never seen from a step on gets no feedback).
+      (``babyai/*`` only). Its one phrasing is the expert's ``"action"`` style; ``unseen`` is
+      ``"hindsight"`` (default: toward where later steps saw the target) or ``"search"``.
 
     Options whose value is ``None`` are left out (the reflector's default); the others go to the
     reflector's constructor. Raises ``ValueError`` for an unknown name, an environment the
@@ -132,10 +132,7 @@ def make_reflector(name: str, env_id: str, **options: Any) -> Reflector:
         if options.pop("style", "action") != "action":
             raise ValueError("the trajectory reflector has a single phrasing (the expert's 'action' style): "
                              "leave reflector_style unset")
-        if "unseen" in options:
-            raise ValueError("reflector_unseen applies to the BabyAI expert only: the trajectory reflector gives no "
-                             "feedback where the target is never seen; leave it unset")
-        cls = BabyAITrajectoryReflector
+        cls = BabyAITrajectoryReflector   # unseen: "hindsight" (default) or "search"
     else:
         raise ValueError(f"unknown reflector {name!r}: expected one of {list(REFLECTOR_NAMES)}")
     try:

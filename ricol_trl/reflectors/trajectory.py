@@ -47,7 +47,7 @@ from typing import Any, Iterable, Sequence
 from minigrid.core.constants import COLOR_TO_IDX, DIR_TO_VEC, STATE_TO_IDX
 
 from ..envs.babyai import ACTIONS
-from .babyai import PREFERENCE
+from .babyai import PREFERENCE, SEARCH_ACTION
 from .base import HindsightView, Reflection, Reflector, action_of, stable_json
 
 __all__ = [
@@ -517,6 +517,13 @@ class _Search:
 # ---------------------------------------------------------------------------------------------
 
 
+def _subgoal_in_view(stage: Stage, view: BabyAIView) -> bool:
+    """Whether ``view`` shows the object the stage is about: the one to put it next to once the
+    object to put is carried, else the stage's own object."""
+    wanted = stage.fixed if stage.fixed is not None and stage.desc.matches(view.carrying) else stage.desc
+    return any(wanted.matches(thing) for _, _, thing in view.objects)
+
+
 class BabyAITrajectoryReflector(Reflector):
     """Scripted BabyAI hindsight feedback from the episode's text alone (no ``env_state``).
 
@@ -547,6 +554,16 @@ class BabyAITrajectoryReflector(Reflector):
     mission is not one :func:`parse_mission` reads; no way is found on the map) get
     ``Reflection(feedback=None)`` with the reason in ``raw``: no feedback, never a guess.
 
+    Args:
+        max_states: search budget per step.
+        unseen: what to say at a step whose own observation shows no object of the current
+            subgoal. ``"hindsight"`` (default): the search's label toward where later steps saw
+            it (what the observation of that step alone does not tell). ``"search"``:
+            :data:`~ricol_trl.reflectors.babyai.SEARCH_ACTION` (``"turn left"``), the same for
+            every such view -- a label the observation determines, as the privileged expert's
+            ``unseen="search"`` -- with ``optimal_actions=["turn left"]``; steps whose view shows
+            the object are labelled as with ``"hindsight"``. Still trajectory-only.
+
     Known gaps: the search walks around objects it does not need in hand, where the planner may
     move them (the object to put another next to, toward it; a goto target, toward the object to
     pick up first); a sequence mission whose first part was done before ``t`` and undone (the
@@ -562,14 +579,22 @@ class BabyAITrajectoryReflector(Reflector):
     #: Bumped whenever the analysis or the wording changes (part of the cache key).
     version = 1
 
-    def __init__(self, max_states: int = 50_000):
+    UNSEEN = ("hindsight", "search")
+
+    def __init__(self, max_states: int = 50_000, unseen: str = "hindsight"):
         if int(max_states) < 1:
             raise ValueError(f"max_states must be >= 1, got {max_states!r}")
+        if unseen not in self.UNSEEN:
+            raise ValueError(f"unseen must be one of {self.UNSEEN}, got {unseen!r}")
         self.max_states = int(max_states)
+        self.unseen = unseen
 
     def fingerprint(self) -> str:
-        """Name, version and search budget."""
-        return stable_json({"name": self.name, "version": self.version, "max_states": self.max_states})
+        """Name, version, search budget and (when not the default) the out-of-view rule."""
+        settings = {"name": self.name, "version": self.version, "max_states": self.max_states}
+        if self.unseen != "hindsight":   # the default keeps the fingerprint (and cached reflections) of before
+            settings["unseen"] = self.unseen
+        return stable_json(settings)
 
     def step_input(self, view: HindsightView) -> str:
         """Exactly what it reads for ``view``: the mission and, from step ``t`` on, each step's
@@ -617,6 +642,10 @@ class BabyAITrajectoryReflector(Reflector):
         subgoal = f"{verb} {stage.desc.noun()}" + (f" next to {stage.fixed.noun()}" if stage.fixed else "")
         if stage.role == "goto" and stage.desc.matches(view.front()):
             return Reflection(feedback=None, raw=json.dumps({"reason": "the target is already in front", "subgoal": subgoal}))
+        if self.unseen == "search" and not _subgoal_in_view(stage, view):
+            raw = json.dumps({"reason": "the subgoal's object is out of this step's view", "subgoal": subgoal})
+            return Reflection(feedback=self.feedback_for(rows[t], SEARCH_ACTION), raw=raw,
+                              recommended_action=SEARCH_ACTION, optimal_actions=[SEARCH_ACTION])
         found = search.search(start, self.max_states)
         if found is None:
             wanted = [s.desc for s in mission.stages[k:]] + [s.fixed for s in mission.stages[k:] if s.fixed]
