@@ -375,7 +375,8 @@ def run_train(argv: Sequence[str]) -> dict:
                            train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config)
     trainer.model_id = DEFAULT_MODEL_NAME if script.model == "default" else script.model
     figures: dict = {"output_dir": config.output_dir,   # "auto" resolved: the precisions this run used
-                     "precision": {"acting": trainer.scorer.precision, "critic": trainer.critic_scorer.precision}}
+                     "precision": {"acting": trainer.scorer.precision, "critic": trainer.critic_scorer.precision,
+                                   "update": "bf16" if config.bf16 else "fp16" if config.fp16 else "fp32"}}
     started = time.perf_counter()
     if script.evaluate_before and config.eval_episodes:
         figures["before"] = trainer.evaluate(metric_key_prefix="eval_before")

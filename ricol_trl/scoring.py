@@ -364,6 +364,22 @@ def _decoder_and_head(model):
     return decoder, head
 
 
+@contextlib.contextmanager
+def _own_forward(model):
+    """Inside, ``model.forward`` is the model's own again where accelerate's mixed precision
+    replaced it by an autocast wrapper (``Accelerator.prepare`` keeps the original as
+    ``_original_forward``); restored after. The module's hooks run either way."""
+    wrapped, original = model.__dict__.get("forward"), model.__dict__.get("_original_forward")
+    if wrapped is None or original is None:
+        yield
+        return
+    model.forward = original
+    try:
+        yield
+    finally:
+        model.forward = wrapped
+
+
 #: Forces what every ``"auto"`` precision resolves to in this process: ``fp32``, ``bf16`` or ``auto``.
 PRECISION_ENV = "RICOL_TRL_PRECISION"
 PRECISIONS = ("fp32", "bf16")
@@ -773,13 +789,20 @@ class ActionScorer:
             self._fingerprint = FunctionFingerprint(self.model)
         return f"{self._fingerprint()}|{self.precision}|{self.temperature!r}"
 
+    @contextlib.contextmanager
     def autocast(self):
         """The context this scorer's forwards run in: bf16 autocast on the model's device for
-        ``precision="bf16"``, else nothing. Other forwards whose results are compared with this
-        scorer's (e.g. a diagnostic on the same policy) run in it too."""
-        if self.precision == "bf16":
-            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        ``precision="bf16"``, else none -- and in either case without the autocast wrapper that
+        accelerate's mixed precision puts around ``model.forward`` (a Trainer with ``bf16=True``
+        does), so the scorer's precision is its own, not the training loop's. Other forwards
+        whose results are compared with this scorer's (e.g. a diagnostic on the same policy)
+        run in it too."""
+        with _own_forward(self.model):
+            if self.precision == "bf16":
+                with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16):
+                    yield
+            else:
+                yield
 
     def _call(self, module, input_ids: torch.Tensor, cache=None, **kwargs):
         """Run ``module`` (the model or its decoder) on ``input_ids``, passing the KV cache under

@@ -34,6 +34,8 @@ __all__ = ["SyncedForwards", "SyncedPhases", "forwards_synced", "is_sharded", "l
 
 # models whose forwards are synchronised now (weakly held: a context never keeps a model alive)
 _SYNCED: "weakref.WeakSet[torch.nn.Module]" = weakref.WeakSet()
+# is_sharded's answer per model, with the structure token it was found under (see _structure_token)
+_SHARDED: "weakref.WeakKeyDictionary[torch.nn.Module, tuple]" = weakref.WeakKeyDictionary()
 
 
 def is_sharded(model: torch.nn.Module) -> bool:
@@ -56,6 +58,26 @@ def local_tensor(tensor: torch.Tensor) -> torch.Tensor:
     return tensor.to_local() if isinstance(tensor, DTensor) else tensor
 
 
+def _structure_token(model: torch.nn.Module) -> tuple:
+    """What sharding a model changes, read in O(1): the root's class (FSDP2's ``fully_shard``
+    swaps it), and the first parameter's identity and kind (FSDP2 replaces parameters by
+    ``DTensor``s, FSDP1 by a flat parameter, ZeRO-3 tags them with ``ds_id``)."""
+    first = next(model.parameters(), None)
+    return type(model), id(first), type(first), hasattr(first, "ds_id")
+
+
+def _sharded_now(model: torch.nn.Module) -> bool:
+    """:func:`is_sharded`, scanned again only when the model's :func:`_structure_token` changed:
+    the scan reads every parameter and module (milliseconds on a 135M model with LoRA), and the
+    scorer asks before every forward."""
+    token = _structure_token(model)
+    known = _SHARDED.get(model)
+    if known is None or known[0] != token:
+        known = (token, is_sharded(model))
+        _SHARDED[model] = known
+    return known[1]
+
+
 def forwards_synced(model: torch.nn.Module) -> bool:
     """Whether ``model`` (or the model a PEFT wrapper or DDP holds) is inside a
     :class:`SyncedForwards` context, or sharded: then every forward must be a call of the whole
@@ -63,7 +85,7 @@ def forwards_synced(model: torch.nn.Module) -> bool:
     candidates = [model, getattr(model, "module", None)]
     if hasattr(model, "get_base_model"):
         candidates.append(model.get_base_model())
-    return any(m is not None and m in _SYNCED for m in candidates) or is_sharded(model)
+    return any(m is not None and m in _SYNCED for m in candidates) or _sharded_now(model)
 
 
 class SyncedForwards:

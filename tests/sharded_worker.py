@@ -41,7 +41,7 @@ def main(out: Path, sync: bool) -> None:
     from ricol_trl.prompts import WindowedPrompter
     from ricol_trl.rollout import RolloutSettings, ScoringPolicy, run_rollouts
     from ricol_trl.scoring import ActionScorer
-    from ricol_trl.synced import SyncedForwards, is_sharded
+    from ricol_trl.synced import SyncedForwards, forwards_synced, is_sharded
 
     dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=20))
     rank = dist.get_rank()
@@ -58,10 +58,12 @@ def main(out: Path, sync: bool) -> None:
         if "lora_B" in name:
             parameter.data = torch.randn(parameter.shape, generator=generator) * 0.05
     alone = copy.deepcopy(model)        # the same model, unsharded, run by this process alone
+    report["whole_before_sharding"] = forwards_synced(model)   # remembered, then asked again below
     for layer in model.get_base_model().model.layers:
         fully_shard(layer)
     fully_shard(model)
     report["sharded"] = is_sharded(model)
+    report["whole_after_sharding"] = forwards_synced(model)
     padding = torch.tensor([[tokenizer.eos_token_id]])
 
     def phase(name: str):

@@ -120,6 +120,21 @@ def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp
 
 
 @pytest.mark.slow
+def test_update_precision_times_both_precisions_on_the_same_states(tmp_path):
+    out = tmp_path / "precision.json"
+    result = load_benchmark("cost/update_precision").main(["--model", "tiny", "--states", "4", "--batch-size", "2",
+                                                          "--rounds", "2", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    first, second = result["rounds"]
+    assert (first["first"], second["first"]) == ("fp32", "bf16")   # the order alternates
+    for round_ in result["rounds"]:
+        assert set(round_["seconds_per_state"]) == {"fp32", "bf16"} and min(round_["seconds_per_state"].values()) > 0
+        # bf16 rounds the gradient, it does not turn it: close to fp32's, never equal to it
+        assert 0.99 < round_["gradient_cosine"] < 1.0 and 0 < round_["gradient_relative_difference"] < 0.1
+    assert result["median_fp32_over_bf16"] > 0
+
+
+@pytest.mark.slow
 def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
     bench = load_benchmark("learning/update_sweep")
     argv = ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--agreement-states", "4",
@@ -166,11 +181,13 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
     result = bench.main(argv)
     (run,) = result["conditions"]["bf16"]["seeds"]
     assert run["seed"] == 3 and run["test_seeds"] == [1_000_000, 1_000_001]
-    assert run["run_precision"] == {"acting": "bf16", "critic": "bf16"}   # RICOL_TRL_PRECISION=bf16 reached the run
+    # RICOL_TRL_PRECISION=bf16 reached the run; the condition keeps the update in fp32 (--bf16 false)
+    assert run["run_precision"] == {"acting": "bf16", "critic": "bf16", "update": "fp32"}
     assert set(run["test_success"]) == {"fp32", "bf16"} and run["training_success"] and run["train_seconds"] > 0
     for precision in ("fp32", "bf16"):
         summary = json.loads((tmp_path / f"w/bf16/seed3/eval_test_{precision}/summary.json").read_text())
         assert summary["precision"] == precision and summary["seeds"] == [1_000_000, 1_000_001]
+        assert summary["envs"] == ["babyai/goto"]   # the config's environment, trained and evaluated
     stamp = (tmp_path / "w/bf16/seed3/summary.json").stat().st_mtime
     again = bench.main(argv)   # finished runs are kept, not trained again
     assert (tmp_path / "w/bf16/seed3/summary.json").stat().st_mtime == stamp

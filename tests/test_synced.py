@@ -32,6 +32,8 @@ def test_fully_sharded_phases_match_the_unsharded_model_when_synchronised(tmp_pa
     assert result.returncode == 0, result.stderr[-3000:]
     ranks = _ranks(tmp_path)
     assert all(r["sharded"] and r["phases"] == ["rollout", "scoring", "update"] for r in ranks)
+    # the remembered "not sharded" of the model before fully_shard does not outlive the sharding
+    assert all(not r["whole_before_sharding"] and r["whole_after_sharding"] for r in ranks)
     for phase in ("rollout", "scoring", "update"):
         own = [r[phase]["forwards"] for r in ranks]
         assert own[0] != own[1], f"{phase}: the two processes' work should differ"
@@ -65,6 +67,16 @@ def test_one_process_runs_the_context_as_a_no_op():
         model(input_ids=torch.tensor([[1, 2]]))
     assert (synced.forwards, synced.padding, len(calls)) == (0, 0, 1)
     assert not is_sharded(model)
+
+
+def test_the_remembered_answer_follows_parameters_tagged_in_place():
+    # ZeRO-3 partitions the parameters where they are and tags each with ``ds_id``: the same
+    # module and parameter objects, so the remembered "not sharded" must be asked again
+    model, _ = make_tiny_model()
+    assert not forwards_synced(model)
+    for parameter in model.parameters():
+        parameter.ds_id = 0
+    assert forwards_synced(model)
 
 
 def test_the_padding_input_must_be_one_row_of_tokens():

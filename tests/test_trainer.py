@@ -965,8 +965,9 @@ def test_the_readme_main_job_config_runs_as_written(tmp_path, capsys):
 def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):
     runs = {}
     for chunk in (0, 2):
+        # the update in fp32 (bf16=None would follow a bf16 acting precision): the two paths' arithmetic is compared
         trainer = trainer_for(tmp_path / f"chunk{chunk}", per_device_train_batch_size=4, updates_per_iteration=None,
-                              update_chunk_size=chunk)
+                              update_chunk_size=chunk, bf16=False)
         calls = []
         original = trainer._chunked_training_step
         trainer._chunked_training_step = lambda model: calls.append(1) or original(model)

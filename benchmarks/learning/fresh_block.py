@@ -11,10 +11,11 @@ trainer's ``eval_seed``) is the *validation* block and is not used here.
 Conditions (what the process's ``"auto"`` resolves to, forced by ``$RICOL_TRL_PRECISION``):
 
 * ``fp32``: everything in fp32 (what a CPU without native bf16 gets);
-* ``bf16``: rollouts, in-context scoring and evaluation in bf16, the update in fp32 (the Trainer's
-  default ``bf16=False``): what ``"auto"`` gives on a CPU with AVX512-BF16/AMX or a GPU;
+* ``bf16``: rollouts, in-context scoring and evaluation in bf16, the update in fp32
+  (``--bf16 false``; what ``"auto"`` gave on a CPU with AVX512-BF16/AMX or a GPU before
+  ``RICOLConfig.bf16`` followed the acting precision);
 * ``bf16_update_bf16``: the same with the update autocast to bf16 too (``--bf16 true``), so the
-  policy is trained in the precision it acts in.
+  policy is trained in the precision it acts in: what ``"auto"`` gives there now.
 
 Every adapter is evaluated on the test block in each of ``--eval-precisions`` (default both), so
 the precision a policy was trained in and the one it acts in are separated.
@@ -42,7 +43,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 CONDITIONS = {
     "fp32": ({"RICOL_TRL_PRECISION": "fp32"}, []),
-    "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, []),
+    "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--bf16", "false"]),
     "bf16_update_bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--bf16", "true", "--use_cpu", "true"]),
 }
 
@@ -65,14 +66,15 @@ def run_one(args, condition: str, seed: int) -> None:
     if not (run_dir / "summary.json").exists():
         command = cli + ["train", "--config", args.config, "--output_dir", str(run_dir), "--seed", str(seed),
                          "--rollout_seed", str(10_000 * seed), "--eval_episodes", "0", "--disable_tqdm", "true",
-                         *(["--model", args.model] if args.model != "default" else []), *flags, *args.train_args]
+                         *(["--model", args.model] if args.model != "default" else []), *args.train_env, *flags,
+                         *args.train_args]
         times["train_seconds"] = _run(command, env_extra, run_dir / "train.log")
         times_file.write_text(json.dumps(times))
     for precision in args.eval_precisions:
         out = run_dir / f"eval_test_{precision}"
         if (out / "summary.json").exists():
             continue
-        command = cli + ["eval", "--adapter", str(run_dir), "--episodes", str(args.episodes), "--num-envs",
+        command = cli + ["eval", "--adapter", str(run_dir), "--env", args.env, "--episodes", str(args.episodes), "--num-envs",
                          str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--output-dir", str(out),
                          "--no-progress", "--precision", precision,
                          *(["--model", args.model] if args.model != "default" else [])]
@@ -121,7 +123,7 @@ def report(args) -> dict:
             entry[f"acting_{precision}"] = figures
         table[condition] = entry
     result = {
-        "config": args.config, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
+        "config": args.config, "env": args.env, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
         "validation_block": [100_000, 100_099], "training_seeds": "rollout_seed = 10000 * seed",
         "command": "python benchmarks/learning/fresh_block.py " + " ".join(args.argv), "note": args.note, "conditions": table,
     }
@@ -146,6 +148,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (seed, condition) pair from the i-th")
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--note", default="", help="how the runs were made, when not all by this command (kept in the report)")
+    parser.add_argument("--env", default=None,
+                        help="environment trained and evaluated on (default: the config's env), e.g. babyai/pickup")
     parser.add_argument("--train-arg", dest="train_args", action="append", default=[],
                         help="an extra ricol-trl train flag (repeatable; e.g. --train-arg=--num_iterations --train-arg=1)")
     args = parser.parse_args(argv)
@@ -155,6 +159,13 @@ def main(argv=None) -> dict:
     if unknown:
         parser.error(f"unknown conditions {sorted(unknown)}; choose from {sorted(CONDITIONS)}")
     args.seeds = [int(s) for s in args.seeds.split(",") if s]
+    if args.env is None:   # the config's environment: the evaluation plays the task the run trained on
+        import yaml
+
+        args.env = (yaml.safe_load((ROOT / args.config).read_text()) or {}).get("env", "babyai/goto")
+        args.train_env = []
+    else:
+        args.train_env = ["--env", args.env]
     args.eval_precisions = [p for p in args.eval_precisions.split(",") if p]
     index, count = (int(x) for x in args.shard.split("/"))
     if not args.report_only:
