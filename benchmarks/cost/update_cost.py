@@ -65,6 +65,16 @@ def scoring_forward(scorer: ActionScorer, prompts, actions) -> float:
     return (time.perf_counter() - start) / len(prompts)
 
 
+def lora_model(name: str):
+    """``(model, tokenizer)``: the model called ``name`` (``"default"``: SmolLM2-135M-Instruct) in
+    fp32 with the README recipe's LoRA (r=8, alpha=16, every linear layer)."""
+    from peft import LoraConfig, get_peft_model
+
+    model, tokenizer = load_model(None if name == "default" else name, dtype=torch.float32)
+    config = LoraConfig(r=8, lora_alpha=16, target_modules="all-linear", lora_dropout=0.0, task_type="CAUSAL_LM")
+    return get_peft_model(model, config), tokenizer
+
+
 def update_step(model, prompt_ids, action_ids, share_prefix: bool):
     """One micro-batch's forward + backward of the target loss (pi* uniform: the cost does not
     depend on it); returns (seconds, log-probs, LoRA gradients)."""
@@ -122,12 +132,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    from peft import LoraConfig, get_peft_model
-
     started = time.perf_counter()
-    model, tokenizer = load_model(None if args.model == "default" else args.model, dtype=torch.float32)
-    model = get_peft_model(model, LoraConfig(r=8, lora_alpha=16, target_modules="all-linear", lora_dropout=0.0,
-                                             task_type="CAUSAL_LM"))
+    model, tokenizer = lora_model(args.model)
     scorer = ActionScorer(model, tokenizer)
     results = []
     for history_window in args.history_windows:

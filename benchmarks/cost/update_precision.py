@@ -31,9 +31,8 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from update_cost import collect_states, update_step  # noqa: E402  (a sibling script, not a package)
+from update_cost import collect_states, lora_model, update_step  # noqa: E402  (a sibling script, not a package)
 
-from ricol_trl.models import load_model  # noqa: E402
 from ricol_trl.scoring import ActionScorer, preferred_precision  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
@@ -75,12 +74,8 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error("--rounds, --states and --batch-size must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
-    from peft import LoraConfig, get_peft_model
-
     started = time.perf_counter()
-    model, tokenizer = load_model(None if args.model == "default" else args.model, dtype=torch.float32)
-    model = get_peft_model(model, LoraConfig(r=8, lora_alpha=16, target_modules="all-linear", lora_dropout=0.0,
-                                             task_type="CAUSAL_LM"))
+    model, tokenizer = lora_model(args.model)
     torch.manual_seed(args.seed)
     for name, parameter in model.named_parameters():   # a LoRA that is not zero, as after the first update
         if "lora_B" in name:
