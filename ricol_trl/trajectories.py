@@ -52,6 +52,7 @@ __all__ = [
     "summarize",
     "success_interval",
     "seed_interval",
+    "paired_seed_difference",
     "replace_columns",
     "episodes",
     "load_trajectories",
@@ -222,6 +223,16 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
          2.045, 2.042)
 
 
+def _t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """``(mean, half-width)`` of the 95 % Student-t interval of ``values`` (two or more)."""
+    n = len(values)
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    df = n - 1
+    t = _T975[df - 1] if df <= len(_T975) else 1.96 + (1.96 ** 3 + 1.96) / (4 * df)
+    return mean, t * sd / math.sqrt(n)
+
+
 def seed_interval(rates: Sequence[float]) -> tuple[float, float, float]:
     """``(mean, low, high)``: the mean of per-seed success rates and its 95 % Student-t interval
     over seeds, clipped to [0, 1].
@@ -237,13 +248,23 @@ def seed_interval(rates: Sequence[float]) -> tuple[float, float, float]:
         raise ValueError(f"seed_interval needs at least two seeds' rates, got {len(values)}")
     if any(not 0.0 <= v <= 1.0 for v in values):
         raise ValueError(f"rates must lie in [0, 1], got {values}")
-    n = len(values)
-    mean = sum(values) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    df = n - 1
-    t = _T975[df - 1] if df <= len(_T975) else 1.96 + (1.96 ** 3 + 1.96) / (4 * df)
-    half = t * sd / math.sqrt(n)
+    mean, half = _t_interval(values)
     return mean, max(0.0, mean - half), min(1.0, mean + half)
+
+
+def paired_seed_difference(rates: Sequence[float], baseline: Sequence[float]) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean over training seeds of ``rates[s] - baseline[s]`` -- two
+    conditions trained with the same seeds and evaluated on the same episodes -- and its 95 %
+    Student-t interval, in [-1, 1]. Pairing by seed removes the spread the seeds share (a seed
+    that fails in both conditions), so it separates two conditions that the two
+    :func:`seed_interval` s side by side cannot. Needs two or more pairs of rates in [0, 1]."""
+    a, b = [float(r) for r in rates], [float(r) for r in baseline]
+    if len(a) != len(b) or len(a) < 2:
+        raise ValueError(f"paired_seed_difference needs two or more pairs of rates, got {len(a)} and {len(b)}")
+    if any(not 0.0 <= v <= 1.0 for v in a + b):
+        raise ValueError(f"rates must lie in [0, 1], got {a} and {b}")
+    mean, half = _t_interval([x - y for x, y in zip(a, b)])
+    return mean, max(-1.0, mean - half), min(1.0, mean + half)
 
 
 def load_trajectories(path_or_id: str, split: str = "train", **kwargs: Any) -> datasets.Dataset:

@@ -194,6 +194,19 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
     assert again["conditions"] == result["conditions"]
 
 
+def test_fresh_block_pairs_conditions_by_the_seeds_both_evaluated():
+    paired = load_benchmark("learning/fresh_block").paired_differences
+    seeds = lambda rates: [{"seed": s, "test_success": {"bf16": r}} for s, r in rates.items()]  # noqa: E731
+    table = {"bf16": {"seeds": seeds({0: 0.6, 1: 0.9, 2: 0.86})},
+             "bf16_update_bf16": {"seeds": seeds({0: 0.5, 1: 0.9, 3: 0.2})}}   # seeds 2 and 3 unpaired
+    result = paired(table, ["bf16", "fp32"])
+    (entry,) = result["bf16_update_bf16 - bf16"].values()
+    assert list(result["bf16_update_bf16 - bf16"]) == ["acting_bf16"]   # nothing was evaluated in fp32
+    assert entry["seeds"] == [0, 1] and entry["differences"] == pytest.approx([-0.1, 0.0])
+    assert entry["mean"] == pytest.approx(-0.05) and entry["t_interval"][0] < -0.05 < entry["t_interval"][1]
+    assert paired({"bf16": table["bf16"]}, ["bf16"]) == {}   # one condition: nothing to pair
+
+
 def test_babyai_solution_lengths_measures_every_task_against_both_caps(tmp_path):
     out = tmp_path / "lengths.json"
     report = load_benchmark("signal/babyai_solution_lengths").main(["--episodes", "3", "--output", str(out)])

@@ -383,3 +383,22 @@ def test_seed_interval_is_the_t_interval_of_the_seed_means():
         seed_interval([0.5])
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         seed_interval([0.5, 45.0])   # a percentage, not a rate
+
+
+def test_paired_seed_difference_is_the_t_interval_of_the_per_seed_differences():
+    from ricol_trl.trajectories import paired_seed_difference, seed_interval
+
+    a, b = [0.50, 0.90, 0.73, 0.14, 0.98], [0.60, 0.90, 0.86, 0.13, 0.99]
+    mean, low, high = paired_seed_difference(a, b)
+    d = [x - y for x, y in zip(a, b)]
+    sd = (sum((x - sum(d) / 5) ** 2 for x in d) / 4) ** 0.5
+    assert mean == pytest.approx(sum(d) / 5) and high - mean == pytest.approx(2.776 * sd / 5 ** 0.5, abs=1e-9)
+    assert low < mean < 0 < high
+    # the seeds' shared spread cancels: the unpaired intervals are far wider than the paired one
+    assert seed_interval(a)[2] - seed_interval(a)[1] > 4 * (high - low)
+    # one condition better on every seed by the same margin: a point interval above 0
+    assert paired_seed_difference([0.3, 0.6, 0.9], [0.2, 0.5, 0.8]) == pytest.approx((0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match="two or more pairs"):
+        paired_seed_difference([0.5, 0.6], [0.5])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        paired_seed_difference([0.5, 60.0], [0.5, 0.6])

@@ -83,6 +83,28 @@ def run_one(args, condition: str, seed: int) -> None:
     print(f"{condition} seed {seed}: done", flush=True)
 
 
+def paired_differences(table: dict, precisions: list[str]) -> dict:
+    """Each later condition against each earlier one, seed by seed where both evaluated the same
+    training seed in the same acting precision (:func:`ricol_trl.trajectories.paired_seed_difference`):
+    ``"<condition> - <baseline>"`` -> per acting precision the seeds, their differences and the
+    mean with its t-interval. Needs two shared seeds."""
+    from ricol_trl.trajectories import paired_seed_difference
+
+    names, pairs = list(table), {}
+    for i, baseline in enumerate(names):
+        for condition in names[i + 1 :]:
+            for precision in precisions:
+                rates = [{s["seed"]: s["test_success"].get(precision) for s in table[c]["seeds"]} for c in (condition, baseline)]
+                seeds = sorted(s for s in rates[0] if rates[0][s] is not None and rates[1].get(s) is not None)
+                if len(seeds) < 2:
+                    continue
+                mean, low, high = paired_seed_difference([rates[0][s] for s in seeds], [rates[1][s] for s in seeds])
+                pairs.setdefault(f"{condition} - {baseline}", {})[f"acting_{precision}"] = {
+                    "seeds": seeds, "differences": [rates[0][s] - rates[1][s] for s in seeds],
+                    "mean": mean, "t_interval": [low, high]}
+    return pairs
+
+
 def report(args) -> dict:
     from ricol_trl.trajectories import seed_interval, success_interval
 
@@ -126,6 +148,7 @@ def report(args) -> dict:
         "config": args.config, "env": args.env, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
         "validation_block": [100_000, 100_099], "training_seeds": "rollout_seed = 10000 * seed",
         "command": "python benchmarks/learning/fresh_block.py " + " ".join(args.argv), "note": args.note, "conditions": table,
+        "paired": paired_differences(table, args.eval_precisions),
     }
     if args.output:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
