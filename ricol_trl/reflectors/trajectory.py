@@ -555,7 +555,7 @@ class BabyAITrajectoryReflector(Reflector):
     ``Reflection(feedback=None)`` with the reason in ``raw``: no feedback, never a guess.
 
     Args:
-        max_states: search budget per step.
+        max_states: search budget per step (past it the step gets no feedback).
         unseen: what to say at a step whose own observation shows no object of the current
             subgoal. ``"hindsight"`` (default): the search's label toward where later steps saw
             it (what the observation of that step alone does not tell). ``"search"``:
@@ -570,9 +570,6 @@ class BabyAITrajectoryReflector(Reflector):
     object picked up, then dropped) is planned from its first part again; walls are known only
     where a scan reached them, so a target against an unseen wall may be approached from the
     wall's side.
-
-    Args:
-        max_states: search budget per step (past it the step gets no feedback).
     """
 
     name = "babyai-trajectory"

@@ -190,7 +190,7 @@ class RICOLConfig(TrainingArguments):
         bf16 (`bool` or `None`, defaults to `None`): the update's forwards and backwards autocast to
             bf16 (TrainingArguments' ``bf16``; the LoRA weights and the optimizer stay fp32).
             ``None``: on exactly where the policy acts in bf16 -- ``scoring_precision`` resolved
-            as above -- so a machine that runs bf16 natively trains in it too (1.7x faster
+            as above -- so a machine that runs bf16 natively trains in it too (1.44x faster
             updates on an AVX512-BF16 CPU, docs/trainer.md) and one without it stays in fp32
             (where bf16 is emulated, several times slower). On a CPU-only machine ``use_cpu``
             is then set, as TrainingArguments asks for bf16 on a CPU. ``True``/``False`` force it.
