@@ -4,7 +4,8 @@
 :class:`~ricol_trl.trainer.RICOLConfig` (and of ``transformers.TrainingArguments``) is a flag, plus
 the script options of :class:`TrainScriptArguments` (model, environments, reflector, LoRA). A YAML
 file given with ``--config`` holds the same keys; flags on the command line win, as with
-``trl grpo --config``. It evaluates (greedy) before and after training, prints both success rates
+``trl grpo --config`` (``inherit: other.yaml`` in the file reads that one first, so a recipe holds
+only what it changes). It evaluates (greedy) before and after training, prints both success rates
 and saves the adapter, the trajectories and the learning curve under ``output_dir``.
 
     ricol-trl train --config examples/train_babyai_goto.yaml
@@ -42,6 +43,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Sequence
 
 from .prompts import DEFAULT_HISTORY_WINDOW, check_history_window
@@ -129,8 +131,9 @@ class TrainScriptArguments:
                                                                 "'self' (HFReflector with the policy model), 'openai' (OpenAIReflector) or 'none'."})
     reflector_style: str | None = field(default=None, metadata={"help": "Phrasing of reflector='expert' (BabyAI, key-door: "
                                                                         "'brief', 'action' or 'recommend'; default: the reflector's)."})
-    reflector_unseen: str | None = field(default=None, metadata={"help": "BabyAI expert only: what it recommends while the mission's "
-                                                                         "object is out of view ('plan' or 'search'; default: the reflector's)."})
+    reflector_unseen: str | None = field(default=None, metadata={"help": "BabyAI expert and trajectory reflectors: what they recommend "
+                                                                         "while the mission's object is out of view (expert: 'plan' or 'search'; "
+                                                                         "trajectory: 'hindsight' or 'search'; default: the reflector's)."})
     reflector_model: str | None = field(default=None, metadata={"help": "Model name for reflector='openai'."})
     reflector_base_url: str | None = field(default=None, metadata={"help": "Endpoint for reflector='openai' (API key from OPENAI_API_KEY)."})
     reflector_prompt: str = field(default="default", metadata={"help": "LLM reflectors ('openai', 'self'): 'default' (one request per "
@@ -175,19 +178,44 @@ def train_parser():
     return HfArgumentParser((TrainScriptArguments, RICOLConfig), prog="ricol-trl train")
 
 
-def _read_config(path: str, known: set[str], command: str) -> dict:
+def _read_config(path: str, known: set[str], command: str, _chain: tuple[Path, ...] = ()) -> dict:
     """The options of a ``--config`` YAML file (a mapping of option names to values); exits with a
-    one-line message for a file that is not a mapping or names an option ``known`` lacks."""
+    one-line message for a file that is not a mapping or names an option ``known`` lacks.
+
+    ``inherit: other.yaml`` (a path relative to the file's folder) reads that file first and lets this
+    one override its options, so a recipe that differs from another in a few keys holds only those."""
     import yaml
 
+    path = Path(path)
+    chain = (*_chain, path.resolve())
+    if not path.is_file():
+        named_by = f" (inherited by {_chain[-1]})" if _chain else ""
+        raise SystemExit(f"ricol-trl {command}: no config file {path}{named_by}")
     with open(path) as handle:
         values = yaml.safe_load(handle) or {}
     if not isinstance(values, dict):
         raise SystemExit(f"ricol-trl {command}: {path} must hold a mapping of option names to values")
+    inherited = {}
+    if "inherit" in values:
+        base = values.pop("inherit")
+        if not isinstance(base, str) or not base:
+            raise SystemExit(f"ricol-trl {command}: 'inherit' in {path} must name one YAML file, got {base!r}")
+        base_path = path.parent / base
+        if base_path.resolve() in chain:
+            raise SystemExit(f"ricol-trl {command}: {path} inherits from itself through {base_path}")
+        inherited = _read_config(str(base_path), known, command, chain)
     unknown = sorted(k for k in values if k.replace("-", "_") not in known)
     if unknown:
         raise SystemExit(f"ricol-trl {command}: unknown option(s) in {path}: {', '.join(unknown)}")
-    return {k.replace("-", "_"): v for k, v in values.items()}
+    return {**inherited, **{k.replace("-", "_"): v for k, v in values.items()}}
+
+
+def train_config_values(path: str | os.PathLike) -> dict:
+    """The options a ``ricol-trl train --config`` file sets, with ``inherit`` resolved (a value of
+    ``null`` leaves the option at its default); exits with one line for an unknown option."""
+    parser = train_parser()
+    known = {f.name for dataclass_type in parser.dataclass_types for f in dataclasses.fields(dataclass_type)}
+    return _read_config(str(path), known, "train")
 
 
 def _yaml_to_argv(path: str, known: set[str]) -> list[str]:

@@ -111,7 +111,7 @@ def test_train_unknown_reflector_name_before_loading(tmp_path, loads):
 def test_train_reflector_that_cannot_serve_the_env_before_loading(tmp_path, loads):
     with pytest.raises(ValueError, match="the trajectory reflector reads BabyAI-Text episodes only"):
         run_train(train_argv(tmp_path, "--env", "keydoor", "--reflector", "trajectory"))
-    with pytest.raises(ValueError, match="reflector_unseen applies to the BabyAI expert only"):
+    with pytest.raises(ValueError, match="reflector_unseen applies to BabyAI's reflectors only"):
         run_train(train_argv(tmp_path, "--env", "keydoor", "--reflector_unseen", "search"))
     with pytest.raises(SystemExit, match="--reflector_prompt must be 'default' or 'hindsight'"):
         run_train(train_argv(tmp_path, "--reflector", "self", "--reflector_prompt", "hindsigth"))

@@ -3,13 +3,11 @@ make_reflector, of the example config that trains with it, and of a tiny run of 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
 import datasets
 import pytest
-import yaml
 
 from ricol_trl.reflectors import (
     BabaIsAIReflector,
@@ -295,16 +293,13 @@ def test_make_reflector_refuses_what_does_not_apply(name, env_id, options, messa
 
 
 def test_the_example_config_parses_and_names_the_trajectory_reflector():
-    from ricol_trl.cli import train_parser
+    from ricol_trl.cli import train_config_values
 
-    values = yaml.safe_load(EXAMPLE.read_text())
+    values = train_config_values(EXAMPLE)   # inherit resolved: the main job's options, then this file's
     assert values["reflector"] == "trajectory" and values["env"] == "babyai/goto"
-    assert "reflector_style" not in values and "reflector_unseen" not in values
-    parser = train_parser()
-    known = {f.name for kind in parser.dataclass_types for f in dataclasses.fields(kind)}
-    assert set(values) <= known
+    assert values["reflector_style"] is None and values["reflector_unseen"] is None   # the reflector's defaults
     # the same job as the main one otherwise
-    main_job = yaml.safe_load((ROOT / "examples" / "train_babyai_goto.yaml").read_text())
+    main_job = train_config_values(ROOT / "examples" / "train_babyai_goto.yaml")
     changed = {k for k in set(values) | set(main_job) if values.get(k) != main_job.get(k)}
     assert changed == {"reflector", "reflector_style", "reflector_unseen", "output_dir"}
 

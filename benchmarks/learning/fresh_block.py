@@ -182,10 +182,10 @@ def main(argv=None) -> dict:
     if unknown:
         parser.error(f"unknown conditions {sorted(unknown)}; choose from {sorted(CONDITIONS)}")
     args.seeds = [int(s) for s in args.seeds.split(",") if s]
-    if args.env is None:   # the config's environment: the evaluation plays the task the run trained on
-        import yaml
+    if args.env is None:   # the config's environment (inherit resolved): the evaluation plays the task the run trained on
+        from ricol_trl.cli import train_config_values
 
-        args.env = (yaml.safe_load((ROOT / args.config).read_text()) or {}).get("env", "babyai/goto")
+        args.env = train_config_values(ROOT / args.config).get("env", "babyai/goto")
         args.train_env = []
     else:
         args.train_env = ["--env", args.env]

@@ -123,7 +123,7 @@ def make_reflector(name: str, env_id: str, **options: Any) -> Reflector:
         if "style" in options and family == "babaisai":
             raise ValueError("the BabaIsAI expert has a single phrasing: leave reflector_style unset")
         if "unseen" in options and family != "babyai":
-            raise ValueError(f"reflector_unseen applies to the BabyAI expert only, not to {env_id!r}: leave it unset")
+            raise ValueError(f"reflector_unseen applies to BabyAI's reflectors only, not to {env_id!r}: leave it unset")
         cls = experts[family]
     elif name == "trajectory":
         if family != "babyai":

@@ -1,0 +1,8 @@
+# ricol-trl train --config examples/train_babyai_open.yaml
+# BabyAI open with the README main job's recipe (examples/train_babyai_goto.yaml, read first through
+# `inherit`): the privileged expert reflector, 3 iterations of 8 training episodes capped at 20
+# steps; evaluation plays to open's own 128-step cap. With this budget the greedy policy stays at
+# 0 % (one seed; docs/trainer.md, "What learns"): the row this file reproduces.
+inherit: train_babyai_goto.yaml
+env: babyai/open
+output_dir: outputs/train_babyai_open
