@@ -916,7 +916,7 @@ def test_cli_train_expert_ceiling_with_the_action_style_prints_intervals(tmp_pat
             assert row["feedback_action"] == ["turn left"] and row["optimal_actions"] == ["turn left"]
     from ricol_trl.cli import expert_reflector
 
-    with pytest.raises(ValueError, match="BabyAI expert only"):
+    with pytest.raises(ValueError, match="BabyAI.s reflectors only"):
         expert_reflector("keydoor", unseen="search")
     record = json.loads((tmp_path / "cli/trajectories/iteration-0000/metrics.json").read_text())
     assert record["update_steps"] == -(-record["rows"] // 4)      # one pass over all rows by default

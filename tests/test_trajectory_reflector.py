@@ -284,7 +284,7 @@ def test_make_reflector_names_the_right_classes():
     ("trajectory", "babyai/goto", {"colour": "red"}, "unexpected keyword"),
     ("expert", "minihack/room", {}, "no scripted expert"),
     ("expert", "babaisai/goto_win", {"style": "brief"}, "single phrasing"),
-    ("expert", "keydoor", {"unseen": "search"}, "BabyAI expert only"),
+    ("expert", "keydoor", {"unseen": "search"}, "BabyAI.s reflectors only"),
     ("expert", "babyai/goto", {"style": "shouting"}, "style must be one of"),
 ])
 def test_make_reflector_refuses_what_does_not_apply(name, env_id, options, message):
