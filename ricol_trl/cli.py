@@ -291,7 +291,19 @@ def train_command(argv: Sequence[str]) -> int:
         print(f"ricol-trl train: {type(error).__name__}: {message}\n"
               "(the full traceback: rerun with --log_level debug)", file=sys.stderr)
         return 1
+    finally:
+        _end_process_group()
     return 0
+
+
+def _end_process_group() -> None:
+    """Destroy the process group ``accelerate launch`` started, before the interpreter exits: left
+    to the interpreter's teardown, its threads can end the process with SIGABRT ("terminate called
+    without an active exception") after the run has finished."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 #: the values of ``--reflector``

@@ -222,6 +222,8 @@ def main(argv=None) -> None:
     trainer.save_model(str(Path(args.output_dir) / "final"))
     if RANK == 0:
         Path(args.output_dir, "done.json").write_text(json.dumps({"global_step": trainer.state.global_step}))
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()   # left to the interpreter's exit, gloo's threads can abort the process
 
 
 if __name__ == "__main__":

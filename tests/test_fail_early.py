@@ -264,3 +264,18 @@ def test_model_path_problem_passes_what_may_load(tmp_path, monkeypatch):
                  "./outputs/run", "outputs/run", "outputs/missing"):   # the last: maybe a Hub id
         assert models.model_path_problem(fine) is None, fine
     assert models.model_path_problem("./outputs/missing") == "no such directory"
+
+
+def test_the_train_command_destroys_the_process_group_it_ran_in_even_when_it_fails(tmp_path, loads):
+    # under `accelerate launch` the group would otherwise be torn down by the interpreter's exit,
+    # where gloo's threads can abort a process whose run had finished
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1)
+    try:
+        with pytest.raises(SystemExit, match="--reflector must be"):
+            main(["train", *train_argv(tmp_path, "--reflector", "expret")])
+        assert not dist.is_initialized()
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()

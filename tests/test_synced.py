@@ -115,6 +115,7 @@ lora = {n: p.detach().sum().item() for n, p in trainer.model.named_parameters() 
 with open(os.path.join(out, f"rank{args.process_index}-{iterations}.json"), "w") as f:
     json.dump({"synced": trainer.synced.on, "forwards": len(forwards), "memo": trainer.scorer.memo is not None,
                "episodes": metrics["eval_episodes"], "lora": lora}, f)
+torch.distributed.destroy_process_group()   # left to the interpreter's exit, gloo's threads can abort the process
 """
 
 
