@@ -210,12 +210,15 @@ def _read_config(path: str, known: set[str], command: str, _chain: tuple[Path, .
     return {**inherited, **{k.replace("-", "_"): v for k, v in values.items()}}
 
 
+def _option_names(parser) -> set[str]:
+    """Every option name of ``ricol-trl train``: the fields of the parser's dataclasses."""
+    return {f.name for dataclass_type in parser.dataclass_types for f in dataclasses.fields(dataclass_type)}
+
+
 def train_config_values(path: str | os.PathLike) -> dict:
     """The options a ``ricol-trl train --config`` file sets, with ``inherit`` resolved (a value of
     ``null`` leaves the option at its default); exits with one line for an unknown option."""
-    parser = train_parser()
-    known = {f.name for dataclass_type in parser.dataclass_types for f in dataclasses.fields(dataclass_type)}
-    return _read_config(str(path), known, "train")
+    return _read_config(str(path), _option_names(train_parser()), "train")
 
 
 def _yaml_to_argv(path: str, known: set[str]) -> list[str]:
@@ -262,8 +265,7 @@ def _train_argv(parser, argv: Sequence[str]) -> list[str]:
         at = argv.index("--config")
         if at + 1 >= len(argv):
             raise SystemExit("ricol-trl train: --config needs a file")
-        known = {f.name for dataclass_type in parser.dataclass_types for f in dataclasses.fields(dataclass_type)}
-        argv = _yaml_to_argv(argv[at + 1], known) + argv[:at] + argv[at + 2 :]
+        argv = _yaml_to_argv(argv[at + 1], _option_names(parser)) + argv[:at] + argv[at + 2 :]
     return argv
 
 
