@@ -19,12 +19,14 @@ Losses, written as the equations of docs/method.md (sections 5 and 6)::
 with ``log pi_theta(a|x)`` the action's summed token log-probs renormalised over the action set
 (the same quantity the scorer computes for acting). For the target loss a state's prompt and its
 K continuations are packed in one sequence under a 4D attention mask
-(:func:`ricol_trl.scoring.pack_continuations`): one forward and one backward per state, not K.
+(:func:`ricol_trl.scoring.pack_states`): one forward and one backward per state, not K; the
+states of a micro-batch are folded into rows of up to :data:`ricol_trl.scoring.FOLD_TOKENS`
+tokens, each state's segment seeing only the prefix and itself.
 
 **Shared prefix.** Every prompt of a micro-batch starts with the same system instruction (~420
 tokens of SmolLM2's chat template, against ~40-100 that differ per state). With
 ``share_prefix=True`` (the default) the micro-batch's longest common prefix is run once (batch 1,
-with gradients), its KV cache is expanded to the batch and the packed tails run against it: the
+with gradients), its KV cache is expanded to the rows and the packed tails run against it: the
 same log-probs and, through the cached keys/values, the same gradients, for one prefix's forward
 and backward instead of B. Under gradient checkpointing (which drops KV caches) or for a
 micro-batch without a common prefix of :data:`MIN_SHARED_PREFIX` tokens, each row holds its
@@ -42,12 +44,13 @@ from typing import Sequence
 import torch
 
 from .scoring import (
+    FOLD_TOKENS,
     attention_mask_for,
     cache_argument,
     common_prefix_length,
     expanded_cache,
     output_cache,
-    pack_continuations,
+    pack_states,
     token_logprobs,
 )
 
@@ -109,34 +112,37 @@ def _shared_prefix(model, prompt_ids: Sequence[Sequence[int]], share_prefix: boo
     return shared, [(layer.keys, layer.values) for layer in output_cache(output).layers]
 
 
-def _packed_logits(model, prompt_ids, completions, shared: int = 0, prefix_layers: list | None = None):
+def _packed_logits(model, prompt_ids, completions, shared: int = 0, prefix_layers: list | None = None,
+                   fold_tokens: int = FOLD_TOKENS):
     """Pack each prompt's tail (after the ``shared`` tokens held in ``prefix_layers``) with its
-    continuations and run them: ``(logits [B, P, V], column of each row position in it,
-    predictors, targets)`` (``predictors``/``targets`` of :func:`ricol_trl.scoring.pack_continuations`).
+    continuations, folded into rows of at most ``fold_tokens`` tokens, and run them: ``(logits
+    [R, P, V], column of each row position in it, the packing)`` (:func:`ricol_trl.scoring.pack_states`:
+    its ``predictors``, ``targets`` and ``row_of``).
 
     ``logits_to_keep`` (a tensor of sequence positions) makes the LM head run on the union of the
     positions that predict a continuation token rather than on every prompt token, which saves the
-    [B, L, vocabulary] logits of the prompt (most of the memory of a forward with SmolLM2's 49k
+    [R, L, vocabulary] logits of the prompt (most of the memory of a forward with SmolLM2's 49k
     vocabulary)."""
     device = next(model.parameters()).device
     base = model.module if hasattr(model, "module") else model
-    input_ids, positions, allowed, predictors, targets = pack_continuations(
-        [ids[shared:] for ids in prompt_ids], completions, offset=shared)
-    keep = sorted({p for per_state in predictors for preds in per_state for p in preds})
+    packed = pack_states([ids[shared:] for ids in prompt_ids], completions, offset=shared, fold_tokens=fold_tokens)
+    keep = sorted({p for per_state in packed.predictors for preds in per_state for p in preds})
     column = {p: j for j, p in enumerate(keep)}
-    cache = {cache_argument(base): expanded_cache(prefix_layers, len(prompt_ids))} if shared else {}
-    logits = model(input_ids=input_ids.to(device), attention_mask=attention_mask_for(base, allowed).to(device),
-                   position_ids=positions.to(device), use_cache=bool(shared),
+    rows = packed.input_ids.shape[0]
+    cache = {cache_argument(base): expanded_cache(prefix_layers, rows)} if shared else {}
+    logits = model(input_ids=packed.input_ids.to(device), attention_mask=attention_mask_for(base, packed.allowed).to(device),
+                   position_ids=packed.positions.to(device), use_cache=bool(shared),
                    logits_to_keep=torch.tensor(keep, device=device), **cache).logits
-    return logits, column, predictors, targets
+    return logits, column, packed
 
 
 def _action_logprobs(model, prompt_ids, action_ids, temperature: float, shared: int = 0,
-                     prefix_layers: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     prefix_layers: list | None = None, fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`packed_action_logprobs` of rows whose first ``shared`` tokens are in ``prefix_layers``."""
     device = next(model.parameters()).device
-    logits, column, predictors, targets = _packed_logits(model, prompt_ids, action_ids, shared, prefix_layers)
-    rows = [b for b, per_state in enumerate(predictors) for preds in per_state for _ in preds]
+    logits, column, packed = _packed_logits(model, prompt_ids, action_ids, shared, prefix_layers, fold_tokens)
+    predictors, targets = packed.predictors, packed.targets
+    rows = [packed.row_of[b] for b, per_state in enumerate(predictors) for preds in per_state for _ in preds]
     cols = [column[p] for per_state in predictors for preds in per_state for p in preds]
     flat_targets = torch.tensor([t for per_state in targets for c in per_state for t in c], device=device)
     token_lp = token_logprobs(logits[rows, cols].float() / temperature, flat_targets)
@@ -154,7 +160,8 @@ def _action_logprobs(model, prompt_ids, action_ids, temperature: float, shared: 
 
 
 def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
-                           temperature: float = 1.0, share_prefix: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+                           temperature: float = 1.0, share_prefix: bool = True,
+                           fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor]:
     """``log pi_theta(a|x)`` over each state's action set, with gradients, in one packed forward.
 
     Args:
@@ -163,12 +170,14 @@ def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_id
         action_ids: per prompt, the K_b actions' token ids.
         temperature: logits are divided by it, as when acting.
         share_prefix: run the prompts' common prefix once, through a KV cache (same result).
+        fold_tokens: fold the states into rows of at most this many tokens after the prefix
+            (:func:`ricol_trl.scoring.pack_states`; 0: a row per state). Same result, less memory.
 
     Returns ``(logprobs [B, K_max], valid [B, K_max])``: renormalised over each action set,
     ``-inf`` where ``valid`` is False (padding of shorter sets).
     """
     shared, layers = _shared_prefix(model, prompt_ids, share_prefix)
-    return _action_logprobs(model, prompt_ids, action_ids, temperature, shared, layers)
+    return _action_logprobs(model, prompt_ids, action_ids, temperature, shared, layers, fold_tokens)
 
 
 def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
@@ -226,23 +235,26 @@ def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids:
 
 def completion_token_logits(model, prompt_ids: Sequence[Sequence[int]], completion_ids: Sequence[Sequence[int]],
                             temperature: float = 1.0, share_prefix: bool = True,
-                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                            fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Logits predicting each completion token, right-padded: ``(logits [B, T, V], targets [B, T],
     mask [B, T])``, from one forward over the prompt + completion rows (one continuation each),
-    the prompts' common prefix run once with ``share_prefix`` as in :func:`packed_action_logprobs`."""
+    the prompts' common prefix run once with ``share_prefix`` and the states folded into rows of
+    ``fold_tokens`` as in :func:`packed_action_logprobs`."""
     device = next(model.parameters()).device
     shared, layers = _shared_prefix(model, prompt_ids, share_prefix)
-    logits, column, predictors, targets = _packed_logits(model, prompt_ids, [[c] for c in completion_ids], shared, layers)
+    logits, column, packed = _packed_logits(model, prompt_ids, [[c] for c in completion_ids], shared, layers,
+                                           fold_tokens)
     width = max(len(c) for c in completion_ids)
     index = torch.zeros(len(completion_ids), width, dtype=torch.long)
     token_targets = torch.zeros(len(completion_ids), width, dtype=torch.long)
     token_mask = torch.zeros(len(completion_ids), width, dtype=torch.bool)
-    for b, (preds, target) in enumerate(zip(predictors, targets)):
+    for b, (preds, target) in enumerate(zip(packed.predictors, packed.targets)):
         n = len(target[0])
         index[b, :n] = torch.tensor([column[p] for p in preds[0]])
         token_targets[b, :n] = torch.tensor(target[0])
         token_mask[b, :n] = True
-    picked = logits.gather(1, index.to(device)[:, :, None].expand(-1, -1, logits.shape[-1]))
+    # each state's logits from its own row: [B, T, V]
+    picked = logits[torch.tensor(packed.row_of, device=device)[:, None], index.to(device)]
     return picked.float() / temperature, token_targets.to(device), token_mask.to(device)
 
 

@@ -131,17 +131,19 @@ def _score(dataset, scorer, feedback_column, feedback_position, token_level, chu
             rows = range(start, min(start + chunk_size, len(dataset)))
             # the taken action (or action 0 for an unmatched free-text answer) carries token terms
             keep = [max(taken[i], 0) for i in rows]
+            items = [(j, s, text) for j, i in enumerate(rows) for s, text in enumerate(feedbacks[i]) if text]
+            icl_prompts = [with_feedback(prompts[rows[j]], text, feedback_position) for j, _, text in items]
+            icl_actions = [action_sets[rows[j]] for j, _, _ in items]
+            icl_keep = [keep[j] for j, _, _ in items]
             if base_column is None:
-                base = scorer.score([prompts[i] for i in rows], [action_sets[i] for i in rows],
-                                    return_logits=keep if token_level else False)
+                # one call for both prompts of a state: the scorer runs the tokens they share once
+                scored = scorer.score([prompts[i] for i in rows] + icl_prompts,
+                                      [action_sets[i] for i in rows] + icl_actions,
+                                      return_logits=keep + icl_keep if token_level else False)
+                base, icl = scored.rows(0, len(rows)), scored.rows(len(rows), len(rows) + len(items))
             else:
                 base = _recorded_scores(scorer, [base_values[i] for i in rows], [action_sets[i] for i in rows])
-            items = [(j, s, text) for j, i in enumerate(rows) for s, text in enumerate(feedbacks[i]) if text]
-            icl = scorer.score(
-                [with_feedback(prompts[rows[j]], text, feedback_position) for j, _, text in items],
-                [action_sets[rows[j]] for j, _, _ in items],
-                return_logits=[keep[j] for j, _, _ in items] if token_level else False,
-            ) if items else None
+                icl = scorer.score(icl_prompts, icl_actions, return_logits=icl_keep if token_level else False) if items else None
             samples_of: dict[int, list[tuple[int, int]]] = {}   # row of the chunk -> (sample, its score's index)
             for n, (j, s, _) in enumerate(items):
                 samples_of.setdefault(j, []).append((s, n))

@@ -41,7 +41,7 @@ from array import array
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 
@@ -49,7 +49,8 @@ from .synced import forwards_synced, local_tensor
 
 __all__ = [
     "ActionScores", "ActionScorer", "encode_prompt", "encode_left_padded", "completion_suffix", "SCORING_METHODS",
-    "pack_continuations", "attention_mask_for", "common_prefix_length", "expanded_cache", "unusable_scores",
+    "pack_continuations", "pack_states", "PackedStates", "FOLD_TOKENS", "attention_mask_for", "common_prefix_length",
+    "expanded_cache", "unusable_scores",
     "cache_argument", "output_cache", "token_logprobs", "conversation_cache", "CONVERSATION_CACHES",
     "uniform_logprobs", "preferred_precision", "PRECISION_ENV", "ScoreMemo", "FunctionFingerprint",
 ]
@@ -85,6 +86,14 @@ class ActionScores:
     def probs(self) -> torch.Tensor:
         """``[B, K]`` probabilities over each action set."""
         return self.logprobs.exp()
+
+    def rows(self, start: int, stop: int) -> "ActionScores":
+        """The scores of states ``start`` to ``stop - 1`` (of one call that scored several lists
+        of prompts together)."""
+        part = slice(start, stop)
+        return ActionScores(self.logprobs[part], self.sequence_logprobs[part], self.token_logprobs[part],
+                            self.completion_ids[part], self.actions[part],
+                            self.token_logits[part] if self.token_logits is not None else None)
 
 
 def token_logprobs(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -150,59 +159,122 @@ def completion_suffix(tokenizer) -> str:
     return suffix
 
 
-def pack_continuations(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Sequence[Sequence[int]]], offset: int = 0):
-    """Pack each prompt with all of its continuations into one row, for a 4D attention mask.
+#: The update's row budget (:func:`ricol_trl.losses.packed_action_logprobs`): a micro-batch's states
+#: are folded into one row while it holds at most this many tokens after the shared prefix. The
+#: scorer does not fold by default (``ActionScorer(fold_tokens=0)``): measured on the README
+#: recipe's states, folding cuts the update's memory growth by a third in fp32 (by a seventh in
+#: bf16) at the same speed, but makes no-grad scoring about 2x slower on a CPU (docs/scoring.md,
+#: "Folded rows").
+FOLD_TOKENS = 1024
 
-    Row b is ``prompt_tails[b] + c_1 + ... + c_K``; continuation k sees the prompt (and the
-    ``offset`` tokens of a shared prefix held in a KV cache before it) and itself, causally, but
-    no other continuation, and its position ids restart where the prompt ends, so every
-    continuation is scored exactly as if it followed the prompt alone. This is how one forward
-    (and, in training, one backward) covers all K actions of a state.
 
-    Returns ``(input_ids [B, L], position_ids [B, L], allowed [B, L, offset + L] bool,
-    predictors, targets)`` where ``targets[b][k]`` are continuation k's token ids and
-    ``predictors[b][k]`` the row positions whose logits predict them. Padding is token 0, and a
-    padding query attends to itself only, so no softmax row is empty.
+class PackedStates(NamedTuple):
+    """Rows of packed states (:func:`pack_states`): ``input_ids``, ``positions`` ``[R, L]``,
+    ``allowed`` ``[R, L, offset + L]`` (bool), and per state ``b``: ``row_of[b]`` (its row),
+    ``targets[b][k]`` (continuation k's token ids) and ``predictors[b][k]`` (the positions in that
+    row whose logits predict them)."""
+
+    input_ids: torch.Tensor
+    positions: torch.Tensor
+    allowed: torch.Tensor
+    predictors: list
+    targets: list
+    row_of: list
+
+
+def pack_states(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Sequence[Sequence[int]]],
+                offset: int = 0, fold_tokens: int = 0, groups: Sequence[Sequence[int]] | None = None) -> PackedStates:
+    """Pack each prompt with all of its continuations, for one forward under a 4D attention mask.
+
+    State b is the segment ``prompt_tails[b] + c_1 + ... + c_K``; continuation k sees the prompt
+    (and the ``offset`` tokens of a shared prefix held in a KV cache before it) and itself,
+    causally, but no other continuation, and its position ids restart where the prompt ends, so
+    every continuation is scored exactly as if it followed the prompt alone. This is how one
+    forward (and, in training, one backward) covers all K actions of a state.
+
+    ``groups`` (lists of state indices, each state in one; default: each state alone) puts the
+    states of a group in one segment that runs their tails' common prefix -- the *trunk*, at most
+    each tail but its last token -- once: the trunk, then each state's rest of its prompt and its
+    continuations, each seeing the shared prefix, the trunk and its own tokens only. A prompt and
+    the same prompt with feedback inserted after the observation share the observation this way
+    (RICL scores both, :func:`ricol_trl.ricl.score_with_feedback`).
+
+    ``fold_tokens=0`` gives each segment its own row (padded to the longest). ``fold_tokens > 0``
+    also folds consecutive segments into one row while it holds at most that many tokens (a
+    longer segment gets a row of its own): less padding, and the shared prefix's keys and values
+    expanded to fewer rows, but each row's attention runs over all of it (docs/scoring.md,
+    "Folded rows"). Either way the numbers are the same up to float rounding. Padding is token 0,
+    and a padding query attends to itself only, so no softmax row is empty.
     """
-    rows, targets, predictors = [], [], []
-    for tail, actions in zip(prompt_tails, completions):
+    for tail in prompt_tails:
         if not tail:
             raise ValueError("each packed row needs at least one prompt token after the shared prefix")
-        row = list(tail)
-        row_targets, row_predictors = [], []
-        for completion in actions:
-            start = len(row)
-            row += completion
-            # token j of the continuation is predicted by the previous token of the row:
-            # the prompt's last token for j = 0, the continuation's own token j-1 after.
-            row_predictors.append([len(tail) - 1] + list(range(start, start + len(completion) - 1)))
-            row_targets.append(list(completion))
-        rows.append(row)
-        targets.append(row_targets)
-        predictors.append(row_predictors)
+    if groups is None:
+        groups = [[b] for b in range(len(prompt_tails))]
+    elif sorted(b for group in groups for b in group) != list(range(len(prompt_tails))):
+        raise ValueError("groups must hold every state exactly once")
+    targets: list = [None] * len(prompt_tails)
+    predictors: list = [None] * len(prompt_tails)
+    segments = []   # (tokens, positions, the spans each token sees, the states in it)
+    for group in groups:
+        trunk = common_prefix_length([prompt_tails[b] for b in group]) if len(group) > 1 else 0
+        tokens = list(prompt_tails[group[0]][:trunk])
+        positions = list(range(offset, offset + trunk))
+        sees: list[tuple] = [((0, i + 1),) for i in range(trunk)]   # per token: the spans of the segment it sees
+        for b in group:
+            branch_start = len(tokens)
+            branch = list(prompt_tails[b][trunk:])
+            tokens += branch
+            positions += range(offset + trunk, offset + len(prompt_tails[b]))
+            sees += [((0, trunk), (branch_start, branch_start + i + 1)) for i in range(len(branch))]
+            last = len(tokens) - 1      # the prompt's last token predicts each continuation's first
+            targets[b], predictors[b] = [], []
+            for completion in completions[b]:
+                begin = len(tokens)
+                tokens += completion
+                positions += range(offset + len(prompt_tails[b]), offset + len(prompt_tails[b]) + len(completion))
+                sees += [((0, trunk), (branch_start, last + 1), (begin, begin + i + 1)) for i in range(len(completion))]
+                predictors[b].append([last] + list(range(begin, begin + len(completion) - 1)))
+                targets[b].append(list(completion))
+        segments.append((tokens, positions, sees, group))
 
-    batch, length = len(rows), max(map(len, rows))
-    input_ids = torch.zeros(batch, length, dtype=torch.long)
-    positions = torch.zeros(batch, length, dtype=torch.long)
-    allowed = torch.zeros(batch, length, offset + length, dtype=torch.bool)
+    row_of_segment, starts, row_lengths = [], [], []
+    for tokens, *_ in segments:
+        if fold_tokens > 0 and row_lengths and row_lengths[-1] + len(tokens) <= fold_tokens:
+            starts.append(row_lengths[-1])
+            row_lengths[-1] += len(tokens)
+        else:
+            starts.append(0)
+            row_lengths.append(len(tokens))
+        row_of_segment.append(len(row_lengths) - 1)
+
+    rows, length = len(row_lengths), max(row_lengths)
+    input_ids = torch.zeros(rows, length, dtype=torch.long)
+    position_ids = torch.zeros(rows, length, dtype=torch.long)
+    allowed = torch.zeros(rows, length, offset + length, dtype=torch.bool)
     allowed[:, :, :offset] = True
-    causal = torch.ones(length, length, dtype=torch.bool).tril()
-    for b, (tail, actions) in enumerate(zip(prompt_tails, completions)):
-        n_prompt = len(tail)
-        input_ids[b, : len(rows[b])] = torch.tensor(rows[b])
-        positions[b, :n_prompt] = torch.arange(offset, offset + n_prompt)
-        allowed[b, :n_prompt, offset : offset + n_prompt] = causal[:n_prompt, :n_prompt]
-        start = n_prompt
-        for completion in actions:
-            n = len(completion)
-            span = slice(start, start + n)
-            positions[b, span] = torch.arange(offset + n_prompt, offset + n_prompt + n)
-            allowed[b, span, offset : offset + n_prompt] = True
-            allowed[b, span, offset + start : offset + start + n] = causal[:n, :n]
-            start += n
-        pad = torch.arange(start, length)
-        allowed[b, pad, offset + pad] = True
-    return input_ids, positions, allowed, predictors, targets
+    row_of = [0] * len(prompt_tails)
+    for (tokens, positions, sees, group), r, at in zip(segments, row_of_segment, starts):
+        input_ids[r, at : at + len(tokens)] = torch.tensor(tokens)
+        position_ids[r, at : at + len(tokens)] = torch.tensor(positions)
+        for i, spans in enumerate(sees):
+            for begin, end in spans:
+                allowed[r, at + i, offset + at + begin : offset + at + end] = True
+        for b in group:
+            row_of[b] = r
+            predictors[b] = [[at + p for p in preds] for preds in predictors[b]]
+    for r, used in enumerate(row_lengths):
+        pad = torch.arange(used, length)
+        allowed[r, pad, offset + pad] = True
+    return PackedStates(input_ids, position_ids, allowed, predictors, targets, row_of)
+
+
+def pack_continuations(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Sequence[Sequence[int]]], offset: int = 0):
+    """:func:`pack_states` with one row per state: ``(input_ids [B, L], position_ids [B, L],
+    allowed [B, L, offset + L] bool, predictors, targets)``, where ``predictors[b][k]`` are the
+    positions of row b whose logits predict ``targets[b][k]``."""
+    packed = pack_states(prompt_tails, completions, offset)
+    return packed.input_ids, packed.positions, packed.allowed, packed.predictors, packed.targets
 
 
 def attention_mask_for(model, allowed: torch.Tensor) -> torch.Tensor:
@@ -655,6 +727,16 @@ class ActionScorer:
             already scored by the same function (same :class:`FunctionFingerprint`, precision and
             temperature) is looked up instead of run. Used only without ``return_logits``; several
             scorers (of one model in two precisions) may share one. Default ``None``: off.
+        fold_tokens: with ``method="packed"``, fold the states of a batch into rows of at most
+            this many tokens after the shared prefix (:func:`pack_states`). Default 0: every
+            state its own row, the faster layout for scoring (folded rows were measured ~2x
+            slower on a CPU, :data:`FOLD_TOKENS`). Same scores to float rounding.
+        share_trunks: with ``method="packed"``, run once the tokens that prompts of one call
+            share beyond the common prefix of them all, when at least ``min_trunk`` (default 8):
+            a prompt and the same prompt with feedback after its observation (RICL scores both,
+            in one call) share the observation (:func:`pack_states`' groups). Default True; same
+            scores to float rounding.
+        min_trunk: the fewest such tokens worth sharing (default 8).
     """
 
     def __init__(
@@ -671,6 +753,9 @@ class ActionScorer:
         prompt_cache_size: int = 0,
         memo: ScoreMemo | None = None,
         conversation_cache: str = "in_place",
+        fold_tokens: int = 0,
+        share_trunks: bool = True,
+        min_trunk: int = 8,
     ):
         if method not in SCORING_METHODS:
             raise ValueError(f"method must be one of {SCORING_METHODS}, got {method!r}")
@@ -682,6 +767,10 @@ class ActionScorer:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if prompt_cache_size < 0:
             raise ValueError(f"prompt_cache_size must be >= 0, got {prompt_cache_size}")
+        if fold_tokens < 0:
+            raise ValueError(f"fold_tokens must be >= 0 (0: one row per state), got {fold_tokens}")
+        if min_trunk < 1:
+            raise ValueError(f"min_trunk must be >= 1 (share_trunks=False turns trunk sharing off), got {min_trunk}")
         if prompt_cache_size and method != "packed":
             raise ValueError(f"prompt_cache_size needs method='packed', got method={method!r}")
         if conversation_cache not in CONVERSATION_CACHES:
@@ -697,6 +786,9 @@ class ActionScorer:
         self.min_extension = min_extension
         self.prompt_cache_size = prompt_cache_size
         self.conversation_cache = conversation_cache
+        self.fold_tokens = fold_tokens
+        self.share_trunks = share_trunks
+        self.min_trunk = min_trunk
         self._tuner_layers: list | None = None
         self._prefix_cache: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
         # kept prompts: per-layer (keys, values) with conversation_cache="copy", a conversation_cache() with "in_place"
@@ -870,18 +962,17 @@ class ActionScorer:
                 else:
                     self.memo.hits += 1
         pending = [i for i in range(len(prompts)) if token_logprobs[i] is None and same_as.get(i, i) == i]
-        # Batches of similar length waste less compute on padding; results go back in input order.
-        order = sorted(pending, key=lambda i: len(prompt_ids[i]) + sum(map(len, completions[i])))
-        run = {"packed": self._score_packed, "cache_copy": self._score_cache_copy, "naive": self._score_naive}[self.method]
         was_training = self.model.training
         self.model.eval()
         try:
             with self.autocast():
-                # kept prompts differ in length, so with them each prompt is its own batch
-                batch_size = 1 if self.prompt_cache_size else self.batch_size
-                for start in range(0, len(order), batch_size):
-                    chunk = order[start : start + batch_size]
-                    lp, lg = run([prompt_ids[i] for i in chunk], [completions[i] for i in chunk], return_logits)
+                for chunk, groups in self._batches(pending, prompt_ids, completions):
+                    chunk_ids, chunk_completions = [prompt_ids[i] for i in chunk], [completions[i] for i in chunk]
+                    if self.method == "packed":
+                        lp, lg = self._score_packed(chunk_ids, chunk_completions, return_logits, groups)
+                    else:
+                        run = self._score_cache_copy if self.method == "cache_copy" else self._score_naive
+                        lp, lg = run(chunk_ids, chunk_completions, return_logits)
                     for j, i in enumerate(chunk):
                         token_logprobs[i] = lp[j]
                         if return_logits:
@@ -910,6 +1001,54 @@ class ActionScorer:
             actions=action_sets,
             token_logits=token_logits if return_logits else None,
         )
+
+    def _batches(self, pending: list[int], prompt_ids: list[list[int]], completions: list) -> list[tuple[list[int], list]]:
+        """The states to run, as batches of at most ``batch_size`` states: ``(their indices,
+        their trunk groups within the batch)`` (:func:`pack_states`' ``groups``).
+
+        With ``share_trunks`` (``method="packed"``, no kept prompts) prompts that share more than
+        the common prefix of all of them by ``min_trunk`` tokens or more -- a prompt and the same
+        prompt with feedback after the observation -- form a group that runs that trunk once;
+        groups are never split across batches. Batches are made of groups of similar length,
+        which wastes less compute on padding; results go back in input order."""
+        def size(i):
+            return len(prompt_ids[i]) + sum(map(len, completions[i]))
+
+        if self.prompt_cache_size:   # kept prompts differ in length: each prompt is its own batch
+            return [([i], [[0]]) for i in sorted(pending, key=size)]
+        groups: list[list[int]] = [[i] for i in pending]
+        if self.share_trunks and self.method == "packed" and len(pending) > 1:
+            by_tokens = sorted(pending, key=lambda i: prompt_ids[i])   # prompts sharing a prefix end up side by side
+            everyone = common_prefix_length([prompt_ids[i] for i in pending])
+            groups, trunk = [[by_tokens[0]]], 0
+            for i in by_tokens[1:]:
+                shared = common_prefix_length([prompt_ids[groups[-1][0]], prompt_ids[i]])
+                # a group's members share one trunk: joining must not shorten it (segments of
+                # unequal length would cost their padding)
+                if (shared - everyone >= self.min_trunk and (len(groups[-1]) == 1 or shared >= trunk)
+                        and len(groups[-1]) < self.batch_size):
+                    groups[-1].append(i)
+                    trunk = shared if len(groups[-1]) == 2 else trunk
+                else:
+                    groups.append([i])
+        groups.sort(key=lambda g: sum(size(i) for i in g))
+        batches, current = [], []
+        for group in groups:
+            if current and sum(map(len, current)) + len(group) > self.batch_size:
+                batches.append(current)
+                current = []
+            current.append(group)
+        if current:
+            batches.append(current)
+        out = []
+        for batch in batches:
+            chunk = [i for group in batch for i in group]
+            local, at = [], 0
+            for group in batch:
+                local.append(list(range(at, at + len(group))))
+                at += len(group)
+            out.append((chunk, local))
+        return out
 
     # ------------------------------------------------------------------ methods
     def _gather_logprobs(self, logits, targets, return_logits):
@@ -1066,7 +1205,7 @@ class ActionScorer:
         while len(self._prompt_cache) > self.prompt_cache_size:
             self._prompt_cache.popitem(last=False)
 
-    def _score_packed(self, prompt_ids, completions, return_logits):
+    def _score_packed(self, prompt_ids, completions, return_logits, groups=None):
         keep = bool(self.prompt_cache_size)
         if keep:    # one prompt per batch in this mode
             version = self._cache_version()   # the same before and after this forward
@@ -1074,14 +1213,14 @@ class ActionScorer:
         else:
             shared, prefix_layers = self._prefix(prompt_ids)
         batch = len(prompt_ids)
-        input_ids, positions, allowed, predictors, targets = pack_continuations(
-            [ids[shared:] for ids in prompt_ids], completions, offset=shared
-        )
+        packed = pack_states([ids[shared:] for ids in prompt_ids], completions, offset=shared,
+                             fold_tokens=0 if keep else self.fold_tokens, groups=groups)
+        input_ids, positions, allowed, predictors, targets = packed[:5]
         mask = attention_mask_for(self.model, allowed)
         if keep and self.conversation_cache == "in_place":
             cache = prefix_layers       # the conversation's own cache: this forward appends to it
         else:
-            cache = expanded_cache(prefix_layers, batch) if prefix_layers is not None else None
+            cache = expanded_cache(prefix_layers, input_ids.shape[0]) if prefix_layers is not None else None
 
         decoder, head = _decoder_and_head(self.model)
         output = self._call(
@@ -1102,7 +1241,7 @@ class ActionScorer:
         flat_rows, flat_cols = [], []
         for b in range(batch):
             for preds in predictors[b]:
-                flat_rows += [b] * len(preds)
+                flat_rows += [packed.row_of[b]] * len(preds)
                 flat_cols += preds
         rows_index = torch.tensor(flat_rows, device=self.device)
         cols_index = torch.tensor(flat_cols, device=self.device)

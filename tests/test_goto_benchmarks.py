@@ -135,6 +135,35 @@ def test_update_precision_times_both_precisions_on_the_same_states(tmp_path):
 
 
 @pytest.mark.slow
+def test_folded_rows_benchmark_times_both_layouts_and_measures_memory_apart(tmp_path):
+    out = tmp_path / "folded.json"
+    result = load_benchmark("cost/folded_rows").main(["--model", "tiny", "--states", "4", "--batch-size", "2",
+                                                     "--rounds", "2", "--precision", "fp32", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    for key in ("update_seconds_per_state", "scoring_seconds_per_state"):
+        assert set(result[key]) == {"fold", "rows"} and all(len(v) == 2 and min(v) > 0 for v in result[key].values())
+    assert len(result["update_ratio_fold_over_rows"]["per_round"]) == 2
+    # each layout's memory was measured in a process of its own: a real, positive growth
+    assert all(v > 0 for v in result["update_peak_resident_growth_gb"].values())
+    # in fp32 the folded layout computes the same step, to float rounding
+    check = result["first_micro_batch_check"]
+    assert check["max_abs_diff_logprobs"] < 1e-4 and check["lora_grad_relative_difference"] < 1e-4
+
+
+@pytest.mark.slow
+def test_one_pass_scoring_benchmark_scores_the_same_rows_both_ways(tmp_path):
+    out = tmp_path / "one_pass.json"
+    result = load_benchmark("cost/one_pass_scoring").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
+                                                          "--rounds", "2", "--precision", "fp32", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert result["rows"] == 8 and result["rows_with_feedback"] > 0
+    assert all(len(v) == 2 and min(v) > 0 for v in result["seconds_per_row"].values())
+    # the shared observation runs once: fewer tokens, the same scores to float rounding
+    assert result["tokens_forwarded_per_row"]["shared"] < result["tokens_forwarded_per_row"]["apart"]
+    assert max(result["max_abs_difference"].values()) < 1e-4
+
+
+@pytest.mark.slow
 def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
     bench = load_benchmark("learning/update_sweep")
     argv = ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--agreement-states", "4",

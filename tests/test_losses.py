@@ -22,7 +22,7 @@ from ricol_trl.losses import (
 )
 from ricol_trl.models import make_tiny_model
 from ricol_trl.prompts import build_messages
-from ricol_trl.scoring import ActionScorer, common_prefix_length, encode_prompt, expanded_cache
+from ricol_trl.scoring import FOLD_TOKENS, ActionScorer, common_prefix_length, encode_prompt, expanded_cache
 
 from precision_tolerance import RUN_PRECISION, assert_close
 
@@ -77,11 +77,12 @@ def pi_star(valid, seed=0):
     return target / target.sum(-1, keepdim=True)
 
 
-def target_step(model, prompt_ids, action_ids, share_prefix, context=contextlib.nullcontext):
+def target_step(model, prompt_ids, action_ids, share_prefix, context=contextlib.nullcontext, fold_tokens=FOLD_TOKENS):
     """``(log-probs, valid, loss, {trainable parameter: gradient})`` of one target-loss step."""
     model.zero_grad(set_to_none=True)
     with context():
-        logp, valid = packed_action_logprobs(model, prompt_ids, action_ids, TEMPERATURE, share_prefix=share_prefix)
+        logp, valid = packed_action_logprobs(model, prompt_ids, action_ids, TEMPERATURE, share_prefix=share_prefix,
+                                             fold_tokens=fold_tokens)
         loss = target_loss(logp, pi_star(valid), valid)
     loss.backward()
     grads = {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
@@ -125,14 +126,26 @@ def test_shared_prefix_gives_the_same_logprobs_loss_and_gradients(tiny_lora, att
                             lambda *a, _eager=eager, **k: eager_calls.append(1) or _eager(*a, **k))
     monkeypatch.setattr(model.config, "_attn_implementation", attention)
 
-    unshared = target_step(model, prompt_ids, action_ids, share_prefix=False)
+    unshared = target_step(model, prompt_ids, action_ids, share_prefix=False, fold_tokens=0)
     with recorded_forwards(model) as shapes:
-        shared = target_step(model, prompt_ids, action_ids, share_prefix=True)
+        shared = target_step(model, prompt_ids, action_ids, share_prefix=True, fold_tokens=0)
     # the prefix ran once (batch 1), then the B packed tails without it
-    width = max(len(p) - shared_length + sum(map(len, a)) for p, a in zip(prompt_ids, action_ids))
-    assert shapes == [(1, shared_length), (len(prompt_ids), width)]
+    segments = [len(p) - shared_length + sum(map(len, a)) for p, a in zip(prompt_ids, action_ids)]
+    assert shapes == [(1, shared_length), (len(prompt_ids), max(segments))]
     assert bool(eager_calls) == (attention == "eager")
     assert_same_step(shared, unshared)
+    # folded (the default): the B tails in one row after the prefix, and the same step again
+    assert sum(segments) <= FOLD_TOKENS
+    with recorded_forwards(model) as shapes:
+        folded = target_step(model, prompt_ids, action_ids, share_prefix=True)
+    assert shapes == [(1, shared_length), (1, sum(segments))]
+    assert_same_step(folded, unshared)
+    # folded without a shared prefix: whole prompts, two to a row of 2 * their length
+    width = max(map(len, prompt_ids)) + max(sum(map(len, a)) for a in action_ids)
+    with recorded_forwards(model) as shapes:
+        folded_whole = target_step(model, prompt_ids, action_ids, share_prefix=False, fold_tokens=2 * width)
+    assert len(shapes) == 1 and shapes[0][0] == (len(prompt_ids) + 1) // 2
+    assert_same_step(folded_whole, unshared)
     assert max(g.abs().max() for g in shared[3].values()) > 1e-2     # gradients are not trivially equal
 
 
@@ -187,7 +200,8 @@ def test_falls_back_to_whole_prompts(tiny_lora, case):
         prompt_ids, action_ids = prompt_ids[:1], action_ids[:1]
     with recorded_forwards(model) as shapes:
         shared = target_step(model, prompt_ids, action_ids, share_prefix=True)
-    assert len(shapes) == 1 and shapes[0][0] == len(prompt_ids)
+    # one forward of the whole prompts (folded into rows), no prefix forward before it
+    assert len(shapes) == 1 and shapes[0][1] >= max(map(len, prompt_ids))
     unshared = target_step(model, prompt_ids, action_ids, share_prefix=False)
     assert torch.equal(shared[0], unshared[0]) and torch.equal(shared[2], unshared[2])
     assert all(torch.equal(g, unshared[3][n]) for n, g in shared[3].items())
@@ -309,8 +323,8 @@ def test_gradient_checkpointing_falls_back_to_whole_prompts():
     finally:
         model.activation_checkpointing_disable()
         model.eval()
-    width = max(len(p) + sum(map(len, a)) for p, a in zip(prompt_ids, action_ids))
-    assert shapes == [(len(prompt_ids), width)]
+    # one forward of the whole prompts (folded into rows), no prefix forward before it
+    assert len(shapes) == 1 and shapes[0][1] >= max(len(p) + sum(map(len, a)) for p, a in zip(prompt_ids, action_ids))
     assert_same_step(checkpointed, reference)
 
 
@@ -377,8 +391,8 @@ def test_the_chunked_backward_gives_the_one_pass_loss_and_gradients(tiny_lora, c
     model.zero_grad(set_to_none=True)
     with recorded_forwards(model) as shapes:
         loss = losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=chunk_size)
-    # the prefix ran once, then the states in chunks
-    assert shapes[0][0] == 1 and [s[0] for s in shapes[1:]] == [min(chunk_size, 5 - i) for i in range(0, 5, chunk_size)]
+    # the prefix ran once, then the states in chunks (each chunk's states folded into one row)
+    assert shapes[0][0] == 1 and [s[0] for s in shapes[1:]] == [1] * len(range(0, 5, chunk_size))
     assert_close(loss, one_pass[2], fp32=1e-5, precision="fp32")   # both computed in fp32 (no autocast)
     for name, p in model.named_parameters():
         if p.requires_grad:

@@ -9,8 +9,16 @@ import pytest
 import torch
 
 from ricol_trl.models import make_tiny_model
-from ricol_trl.prompts import build_conversation, build_messages
-from ricol_trl.scoring import CONVERSATION_CACHES, ActionScorer, completion_suffix, conversation_cache, encode_prompt
+from ricol_trl.prompts import build_conversation, build_messages, with_feedback
+from ricol_trl.scoring import (
+    CONVERSATION_CACHES,
+    ActionScorer,
+    completion_suffix,
+    conversation_cache,
+    encode_prompt,
+    pack_continuations,
+    pack_states,
+)
 
 from precision_tolerance import RUN_PRECISION, assert_close, tolerance
 
@@ -74,6 +82,85 @@ def test_packed_equals_naive_and_renormalises(tiny):
         for k in range(len(ACTIONS)):
             assert_close(packed.token_logprobs[b][k], naive.token_logprobs[b][k], fp32=1e-5)
             assert packed.token_logprobs[b][k].sum().item() == pytest.approx(packed.sequence_logprobs[b, k].item(), abs=1e-6)
+
+
+def test_pack_states_folds_segments_into_rows_within_the_budget():
+    tails = [[5, 6, 7], [8, 9], [10, 11, 12, 13], [14]]
+    actions = [[[1], [2, 3]]] * 4      # segments of 6, 5, 7 and 4 tokens
+    packed = pack_states(tails, actions, offset=2, fold_tokens=12)
+    # greedy in order: 6 + 5 = 11 <= 12, then 7 + 4 = 11
+    assert packed.row_of == [0, 0, 1, 1] and tuple(packed.input_ids.shape) == (2, 11)
+    assert packed.input_ids[0].tolist() == [5, 6, 7, 1, 2, 3, 8, 9, 1, 2, 3]
+    # the second state of row 0 starts at 6: positions restart after the prefix, predictors are in-row
+    assert packed.positions[0, 6:].tolist() == [2, 3, 4, 4, 5]
+    assert packed.predictors[1] == [[7], [7, 9]] and packed.targets[1] == [[1], [2, 3]]
+    allowed = packed.allowed[0]
+    assert allowed[:, :2].all()                                   # everyone sees the shared prefix
+    assert not allowed[6:, 2:8].any() and not allowed[:6, 8:].any()   # segments never see each other
+    assert allowed[8, 2 + 6 : 2 + 8].all() and not allowed[8, 2 + 9 : 2 + 11].any()   # "1" sees its prompt only
+    assert not allowed[3, 2 + 10]
+    # a state longer than the budget gets a row of its own; 0 gives one row per state, as before
+    alone = pack_states(tails, actions, fold_tokens=5)
+    assert alone.row_of == [0, 1, 2, 3] and tuple(alone.input_ids.shape) == (4, 7)
+    assert alone.allowed[3, 4:].sum(-1).tolist() == [1, 1, 1] and alone.allowed[3, 5, 5]   # padding sees itself
+    unfolded = pack_states(tails, actions, offset=2)
+    assert unfolded.row_of == [0, 1, 2, 3]
+    assert all(torch.equal(a, b) for a, b in zip(pack_continuations(tails, actions, offset=2)[:3], unfolded[:3]))
+
+
+@pytest.mark.parametrize("fold_tokens", [0, 64, 100_000])
+def test_folded_rows_score_like_one_row_per_state(tiny, fold_tokens):
+    model, tokenizer = tiny
+    prompts = make_prompts(6, mission_variety=True)
+    scores = ActionScorer(model, tokenizer, batch_size=6, min_extension=1, fold_tokens=fold_tokens,
+                          precision=RUN_PRECISION).score(prompts, ACTIONS, return_logits=True)
+    naive = ActionScorer(model, tokenizer, method="naive", precision=RUN_PRECISION).score(prompts, ACTIONS, return_logits=True)
+    assert_close(scores.sequence_logprobs, naive.sequence_logprobs, fp32=1e-5)
+    for b in range(len(prompts)):
+        for k in range(len(ACTIONS)):
+            assert_close(scores.token_logits[b][k], naive.token_logits[b][k], fp32=1e-4)
+    with pytest.raises(ValueError, match="fold_tokens"):
+        ActionScorer(model, tokenizer, fold_tokens=-1)
+
+
+def test_pack_states_runs_a_groups_shared_trunk_once():
+    # two prompts sharing [5, 6, 7] (the observation) and differing after it (feedback or not)
+    tails = [[5, 6, 7, 8], [5, 6, 7, 20, 21, 8], [30, 8]]
+    actions = [[[1], [2, 3]], [[1], [2, 3]], [[1]]]
+    packed = pack_states(tails, actions, offset=2, groups=[[0, 1], [2]])
+    assert packed.row_of == [0, 0, 1]
+    # the trunk once, then each branch with its continuations
+    assert packed.input_ids[0].tolist() == [5, 6, 7, 8, 1, 2, 3, 20, 21, 8, 1, 2, 3]
+    assert packed.positions[0].tolist() == [2, 3, 4, 5, 6, 6, 7, 5, 6, 7, 8, 8, 9]
+    assert packed.predictors[0] == [[3], [3, 5]] and packed.predictors[1] == [[9], [9, 11]]
+    seen = packed.allowed[0, :, 2:]
+    assert seen[9, :3].all() and not seen[9, 3:7].any() and seen[9, 7:10].all()   # branch 2 sees the trunk, not branch 1
+    assert seen[11].nonzero().flatten().tolist() == [0, 1, 2, 7, 8, 9, 11]        # "2" of branch 2: trunk, its prompt, itself
+    assert seen[4].nonzero().flatten().tolist() == [0, 1, 2, 3, 4]               # "1" of branch 1
+    with pytest.raises(ValueError, match="exactly once"):
+        pack_states(tails, actions, groups=[[0, 1]])
+
+
+def test_a_prompt_and_its_feedback_version_share_their_observation_in_one_call(tiny):
+    model, tokenizer = tiny
+    plain = make_prompts(4, mission_variety=True)
+    with_fb = [with_feedback(p, f"'{ACTIONS[i]}' is the best action here.") for i, p in enumerate(plain)]
+    prompts = plain + with_fb
+    shared = ActionScorer(model, tokenizer, precision=RUN_PRECISION, batch_size=8)
+    apart = ActionScorer(model, tokenizer, precision=RUN_PRECISION, batch_size=8, share_trunks=False)
+    one_call = shared.score(prompts, ACTIONS, return_logits=True)
+    separately = apart.score(prompts, ACTIONS, return_logits=True)
+    naive = ActionScorer(model, tokenizer, method="naive", precision=RUN_PRECISION).score(prompts, ACTIONS)
+    assert_close(one_call.sequence_logprobs, naive.sequence_logprobs, fp32=1e-5)
+    assert_close(one_call.sequence_logprobs, separately.sequence_logprobs, fp32=1e-5)
+    for b in range(len(prompts)):
+        for k in range(len(ACTIONS)):
+            assert_close(one_call.token_logits[b][k], separately.token_logits[b][k], fp32=1e-4)
+    # the observation ran once per state, not twice
+    assert shared.stats["tokens_forwarded"] < apart.stats["tokens_forwarded"]
+    assert one_call.rows(4, 8).actions == [ACTIONS] * 4 and one_call.rows(4, 8).logprobs.shape == (4, len(ACTIONS))
+    with pytest.raises(ValueError, match="min_trunk"):
+        ActionScorer(model, tokenizer, min_trunk=0)
 
 
 def test_prefix_cache_reused_and_invalidated_by_weight_change():
