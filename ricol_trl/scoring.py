@@ -732,7 +732,8 @@ class ActionScorer:
             state its own row, the faster layout for scoring (folded rows were measured ~2x
             slower on a CPU, :data:`FOLD_TOKENS`). Same scores to float rounding.
         share_trunks: with ``method="packed"``, run once the tokens that prompts of one call
-            share beyond the common prefix of them all, when at least ``min_trunk`` (default 8):
+            share beyond the common prefix of them all, when at least ``min_trunk`` (default 8)
+            and at least half of the shorter prompt's tokens after that prefix:
             a prompt and the same prompt with feedback after its observation (RICL scores both,
             in one call) share the observation (:func:`pack_states`' groups). Default True; same
             scores to float rounding.
@@ -1007,9 +1008,10 @@ class ActionScorer:
         their trunk groups within the batch)`` (:func:`pack_states`' ``groups``).
 
         With ``share_trunks`` (``method="packed"``, no kept prompts) prompts that share more than
-        the common prefix of all of them by ``min_trunk`` tokens or more -- a prompt and the same
-        prompt with feedback after the observation -- form a group that runs that trunk once;
-        groups are never split across batches. Batches are made of groups of similar length,
+        the common prefix of all of them by ``min_trunk`` tokens or more, and by at least half of
+        the shorter one's tokens after it -- a prompt and the same prompt with feedback after the
+        observation -- form a group that runs that trunk once; groups are never split across
+        batches. Batches are made of groups of similar length,
         which wastes less compute on padding; results go back in input order."""
         def size(i):
             return len(prompt_ids[i]) + sum(map(len, completions[i]))
@@ -1022,10 +1024,14 @@ class ActionScorer:
             everyone = common_prefix_length([prompt_ids[i] for i in pending])
             groups, trunk = [[by_tokens[0]]], 0
             for i in by_tokens[1:]:
-                shared = common_prefix_length([prompt_ids[groups[-1][0]], prompt_ids[i]])
-                # a group's members share one trunk: joining must not shorten it (segments of
-                # unequal length would cost their padding)
-                if (shared - everyone >= self.min_trunk and (len(groups[-1]) == 1 or shared >= trunk)
+                head = prompt_ids[groups[-1][0]]
+                shared = common_prefix_length([head, prompt_ids[i]])
+                # Worth it only where the trunk is most of both prompts' own tokens (a prompt and
+                # its feedback version: the observation); states that merely start alike would
+                # make long segments of unequal length, whose padding costs more than the trunk
+                # saves. And joining must not shorten a group's trunk.
+                own = min(len(head), len(prompt_ids[i])) - everyone
+                if (shared - everyone >= max(self.min_trunk, own // 2) and (len(groups[-1]) == 1 or shared >= trunk)
                         and len(groups[-1]) < self.batch_size):
                     groups[-1].append(i)
                     trunk = shared if len(groups[-1]) == 2 else trunk

@@ -40,7 +40,8 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from update_cost import collect_states, lora_model  # noqa: E402  (a sibling script, not a package)
+from memory_profile import status_kib  # noqa: E402  (sibling scripts, not a package)
+from update_cost import collect_states, lora_model  # noqa: E402
 
 from ricol_trl.losses import packed_action_logprobs, target_loss  # noqa: E402
 from ricol_trl.scoring import FOLD_TOKENS, ActionScorer  # noqa: E402
@@ -63,14 +64,6 @@ def update_step(model, prompt_ids, action_ids, fold_tokens: int, precision: str)
     loss.backward()
     seconds = time.perf_counter() - start
     return seconds, logp.detach(), torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
-
-
-def status_kib(field: str) -> int:
-    with open("/proc/self/status") as handle:
-        for line in handle:
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    raise RuntimeError(f"/proc/self/status has no {field}")
 
 
 def prepared(args):
