@@ -19,9 +19,9 @@ Losses, written as the equations of docs/method.md (sections 5 and 6)::
 with ``log pi_theta(a|x)`` the action's summed token log-probs renormalised over the action set
 (the same quantity the scorer computes for acting). For the target loss a state's prompt and its
 K continuations are packed in one sequence under a 4D attention mask
-(:func:`ricol_trl.scoring.pack_states`): one forward and one backward per state, not K; the
-states of a micro-batch are folded into rows of up to :data:`ricol_trl.scoring.FOLD_TOKENS`
-tokens, each state's segment seeing only the prefix and itself.
+(:func:`ricol_trl.scoring.pack_states`): one forward and one backward per state, not K; with
+``fold_tokens`` the states of a micro-batch also share rows, each state's segment seeing only the
+prefix and itself.
 
 **Shared prefix.** Every prompt of a micro-batch starts with the same system instruction (~420
 tokens of SmolLM2's chat template, against ~40-100 that differ per state). With
@@ -113,7 +113,7 @@ def _shared_prefix(model, prompt_ids: Sequence[Sequence[int]], share_prefix: boo
 
 
 def _packed_logits(model, prompt_ids, completions, shared: int = 0, prefix_layers: list | None = None,
-                   fold_tokens: int = FOLD_TOKENS):
+                   fold_tokens: int = 0):
     """Pack each prompt's tail (after the ``shared`` tokens held in ``prefix_layers``) with its
     continuations, folded into rows of at most ``fold_tokens`` tokens, and run them: ``(logits
     [R, P, V], column of each row position in it, the packing)`` (:func:`ricol_trl.scoring.pack_states`:
@@ -137,7 +137,7 @@ def _packed_logits(model, prompt_ids, completions, shared: int = 0, prefix_layer
 
 
 def _action_logprobs(model, prompt_ids, action_ids, temperature: float, shared: int = 0,
-                     prefix_layers: list | None = None, fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor]:
+                     prefix_layers: list | None = None, fold_tokens: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`packed_action_logprobs` of rows whose first ``shared`` tokens are in ``prefix_layers``."""
     device = next(model.parameters()).device
     logits, column, packed = _packed_logits(model, prompt_ids, action_ids, shared, prefix_layers, fold_tokens)
@@ -161,7 +161,7 @@ def _action_logprobs(model, prompt_ids, action_ids, temperature: float, shared: 
 
 def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
                            temperature: float = 1.0, share_prefix: bool = True,
-                           fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor]:
+                           fold_tokens: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """``log pi_theta(a|x)`` over each state's action set, with gradients, in one packed forward.
 
     Args:
@@ -171,7 +171,7 @@ def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_id
         temperature: logits are divided by it, as when acting.
         share_prefix: run the prompts' common prefix once, through a KV cache (same result).
         fold_tokens: fold the states into rows of at most this many tokens after the prefix
-            (:func:`ricol_trl.scoring.pack_states`; 0: a row per state). Same result, less memory.
+            (:func:`ricol_trl.scoring.pack_states`; default 0: a row per state). Same result.
 
     Returns ``(logprobs [B, K_max], valid [B, K_max])``: renormalised over each action set,
     ``-inf`` where ``valid`` is False (padding of shorter sets).
@@ -182,7 +182,7 @@ def packed_action_logprobs(model, prompt_ids: Sequence[Sequence[int]], action_id
 
 def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids: Sequence[Sequence[Sequence[int]]],
                          target: Sequence[Sequence[float]], temperature: float = 1.0, chunk_size: int = 2,
-                         scale: float = 1.0) -> torch.Tensor:
+                         scale: float = 1.0, fold_tokens: int = 0) -> torch.Tensor:
     """The target loss of a micro-batch and its gradient, in chunks of states: same gradient as
     ``target_loss(packed_action_logprobs(...)).backward()``, a fraction of its memory.
 
@@ -192,7 +192,8 @@ def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids:
     is differentiated at once -- into the trainable parameters and the prefix's keys/values --
     and its graph freed. Last, the keys' and values' summed gradients go back through the prefix.
     Only the prefix's graph and one chunk's are alive at a time (the whole micro-batch's
-    otherwise). The gradients are added, times ``scale`` (``1 / gradient_accumulation_steps``),
+    otherwise); each chunk's states are folded into rows of ``fold_tokens`` as in
+    :func:`packed_action_logprobs`. The gradients are added, times ``scale`` (``1 / gradient_accumulation_steps``),
     to each trainable parameter's ``.grad``, but only once every chunk's loss is finite: a
     non-finite loss is returned with no gradient added (the caller skips the micro-batch).
 
@@ -210,7 +211,7 @@ def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids:
     n = len(prompt_ids)
     for start in range(0, n, chunk_size):
         chunk = slice(start, start + chunk_size)
-        logp, valid = _action_logprobs(model, prompt_ids[chunk], action_ids[chunk], temperature, shared, leaves)
+        logp, valid = _action_logprobs(model, prompt_ids[chunk], action_ids[chunk], temperature, shared, leaves, fold_tokens)
         loss = target_loss(logp, pad_rows(target[chunk], logp), valid) * (logp.shape[0] / n)
         if not torch.isfinite(loss):
             return loss.detach()
@@ -235,7 +236,7 @@ def target_loss_backward(model, prompt_ids: Sequence[Sequence[int]], action_ids:
 
 def completion_token_logits(model, prompt_ids: Sequence[Sequence[int]], completion_ids: Sequence[Sequence[int]],
                             temperature: float = 1.0, share_prefix: bool = True,
-                            fold_tokens: int = FOLD_TOKENS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                            fold_tokens: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Logits predicting each completion token, right-padded: ``(logits [B, T, V], targets [B, T],
     mask [B, T])``, from one forward over the prompt + completion rows (one continuation each),
     the prompts' common prefix run once with ``share_prefix`` and the states folded into rows of

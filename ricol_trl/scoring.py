@@ -159,12 +159,10 @@ def completion_suffix(tokenizer) -> str:
     return suffix
 
 
-#: The update's row budget (:func:`ricol_trl.losses.packed_action_logprobs`): a micro-batch's states
-#: are folded into one row while it holds at most this many tokens after the shared prefix. The
-#: scorer does not fold by default (``ActionScorer(fold_tokens=0)``): measured on the README
-#: recipe's states, folding cuts the update's memory growth by a third in fp32 (by a seventh in
-#: bf16) at the same speed, but makes no-grad scoring about 2x slower on a CPU (docs/scoring.md,
-#: "Folded rows").
+#: The row budget of a folded update (``RICOLConfig.update_fold_tokens``' value where the update runs
+#: in fp32): a micro-batch's states share a row while it holds at most this many tokens after the
+#: shared prefix. The scorer does not fold by default (``ActionScorer(fold_tokens=0)``): folded
+#: no-grad scoring measured about 2x slower on a CPU (docs/scoring.md, "Folded rows").
 FOLD_TOKENS = 1024
 
 

@@ -389,10 +389,13 @@ def test_the_chunked_backward_gives_the_one_pass_loss_and_gradients(tiny_lora, c
     valid = one_pass[1]
     target = [row[: len(a)].tolist() for row, a in zip(pi_star(valid), action_ids)]
     model.zero_grad(set_to_none=True)
+    fold_tokens = FOLD_TOKENS if chunk_size == 3 else 0
     with recorded_forwards(model) as shapes:
-        loss = losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=chunk_size)
-    # the prefix ran once, then the states in chunks (each chunk's states folded into one row)
-    assert shapes[0][0] == 1 and [s[0] for s in shapes[1:]] == [1] * len(range(0, 5, chunk_size))
+        loss = losses.target_loss_backward(model, prompt_ids, action_ids, target, TEMPERATURE, chunk_size=chunk_size,
+                                           fold_tokens=fold_tokens)
+    # the prefix ran once, then the states in chunks (with fold_tokens, each chunk's states in one row)
+    rows = [1 if fold_tokens else min(chunk_size, 5 - i) for i in range(0, 5, chunk_size)]
+    assert shapes[0][0] == 1 and [s[0] for s in shapes[1:]] == rows
     assert_close(loss, one_pass[2], fp32=1e-5, precision="fp32")   # both computed in fp32 (no autocast)
     for name, p in model.named_parameters():
         if p.requires_grad:

@@ -23,7 +23,7 @@ from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightRefle
 from ricol_trl.ricl import add_advantages
 from ricol_trl.prompts import WindowedPrompter
 from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
-from ricol_trl.scoring import ActionScorer, encode_prompt
+from ricol_trl.scoring import FOLD_TOKENS, ActionScorer, encode_prompt
 
 pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
 
@@ -960,6 +960,34 @@ def test_the_default_critic_is_the_base_model_for_the_target_loss_on_adapters(tm
 def test_the_readme_main_job_config_runs_as_written(tmp_path, capsys):
     # every option of the README's main job is accepted; only the model and the sizes are shrunk here
     run_example_shrunk(ROOT / "examples" / "train_babyai_goto.yaml", tmp_path / "run", capsys)
+
+
+def test_a_folded_update_trains_the_adapter_a_row_per_state_update_trains(tmp_path):
+    runs = {}
+    for fold in (0, 4096):
+        trainer = trainer_for(tmp_path / f"fold{fold}", per_device_train_batch_size=4, updates_per_iteration=None,
+                              update_fold_tokens=fold, bf16=False)
+        shapes = []
+        handle = trainer.model.get_input_embeddings().register_forward_hook(
+            lambda m, args, out: shapes.append(tuple(args[0].shape)) if torch.is_grad_enabled() else None)
+        trainer.train()
+        handle.remove()
+        runs[fold] = (trainer, shapes)
+    # with gradients, a row per state (rows = states of the micro-batch) or all states in one row
+    assert max(rows for rows, _ in runs[0][1]) > 1 and {rows for rows, _ in runs[4096][1]} == {1}
+    losses_of = lambda t: [h["weighted_nll"] for h in t.state.log_history if "weighted_nll" in h]  # noqa: E731
+    assert_close(torch.tensor(losses_of(runs[4096][0])), torch.tensor(losses_of(runs[0][0])), fp32=1e-5, precision="fp32")
+    a, _ = split_state(runs[0][0].model)
+    b, _ = split_state(runs[4096][0].model)
+    moved = sum((w ** 2).sum().item() for n, w in a.items() if "lora_B" in n) ** 0.5
+    apart = sum(((a[n] - b[n]) ** 2).sum().item() for n in a if "lora_B" in n) ** 0.5
+    assert moved > 0.05 and apart < 0.01 * moved   # float rounding, lifted by Adam (see the chunked test)
+    with pytest.raises(ValueError, match="update_fold_tokens"):
+        config(tmp_path, update_fold_tokens=-1)
+    # by default: folded where the update runs in fp32, a row per state where it runs in bf16
+    assert config(tmp_path, bf16=False).update_fold_tokens == FOLD_TOKENS
+    assert config(tmp_path, bf16=True, use_cpu=True).update_fold_tokens == 0
+    assert config(tmp_path, bf16=True, use_cpu=True, update_fold_tokens=512).update_fold_tokens == 512
 
 
 def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):

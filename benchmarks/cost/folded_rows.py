@@ -7,8 +7,8 @@ bf16; ``fp32``: no autocast):
 
 * **update**: forward + backward of the target loss per micro-batch
   (:func:`ricol_trl.losses.packed_action_logprobs` with the shared prefix), with the states folded
-  into rows of up to ``FOLD_TOKENS`` tokens (``fold``, the default) and with one row per state
-  (``rows``, ``fold_tokens=0``, the layout before), alternating which goes first over
+  into rows of up to ``FOLD_TOKENS`` tokens (``fold``: what ``RICOLConfig.update_fold_tokens=None`` gives an
+  fp32 update) and with one row per state (``rows``, ``fold_tokens=0``: a bf16 update's), alternating which goes first over
   ``--rounds``, so both see the same machine load; and how far the folded log-probs and LoRA
   gradients lie from the per-row ones;
 * **scoring**: :meth:`ActionScorer.score` of the N states with a warm prefix cache, the same two

@@ -143,6 +143,15 @@ class RICOLConfig(TrainingArguments):
             ``0`` (default) runs
             the micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
             micro-batch runs in one pass.
+        update_fold_tokens (`int` or `None`, defaults to `None`): the update packs a micro-batch's
+            states (each prompt after the shared prefix, with its actions) into rows of at most
+            this many tokens (:func:`ricol_trl.scoring.pack_states`), each state seeing the prefix
+            and itself only: the same loss and gradient to float rounding, the prefix's keys and
+            values expanded to fewer rows. ``0``: a row per state. ``None`` (default):
+            :data:`ricol_trl.scoring.FOLD_TOKENS` (1,024) where the update runs in fp32 and ``0``
+            where it runs in bf16 (``bf16``, resolved): measured on the README main job, folding
+            took the fp32 peak resident set from 4.3 to 3.6 GB at the same speed, and in bf16
+            raised it (3.6 to 4.0 GB) for 3-5 % more update time (docs/scoring.md, "Folded rows").
 
     Parameters of the self-distillation loss (``loss_type="self_distill"``; TRL's ``SDPOConfig``
     names and defaults; the teacher is pi_k with the step's feedback, scored once per iteration):
@@ -289,6 +298,7 @@ class RICOLConfig(TrainingArguments):
     awr_clip: float = field(default=20.0, metadata={"help": "Upper clip of per-token AWR weights."})
     kl_coef: float = field(default=0.0, metadata={"help": "Coefficient of KL to the adapter-disabled reference."})
     update_chunk_size: int = field(default=0, metadata={"help": "States per forward/backward within a target-loss micro-batch (0: one pass)."})
+    update_fold_tokens: int | None = field(default=None, metadata={"help": "Fold a micro-batch's states into rows of at most this many tokens (0: a row per state; None: 1024 for an fp32 update, 0 for bf16)."})
     distillation_mode: str = field(default="sampled_token", metadata={"help": f"self_distill: one of {DISTILLATION_MODES}."})
     distillation_alpha: float = field(default=1.0, metadata={"help": "self_distill: 0 forward KL, 1 reverse KL, between: interpolated."})
     distillation_topk: int | None = field(default=None, metadata={"help": "self_distill: k of distillation_mode='topk_logits'."})
@@ -331,6 +341,10 @@ class RICOLConfig(TrainingArguments):
         if self.save_total_limit is not None:   # rotated by RICOLTrainer after the seal, not by the Trainer
             self.sealed_save_total_limit, self.save_total_limit = self.save_total_limit, None
         self._resolve_update_precision()
+        if self.update_fold_tokens is None:   # by measurement: folding pays in fp32, not in bf16
+            from ..scoring import FOLD_TOKENS
+
+            self.update_fold_tokens = 0 if (self.bf16 or self.fp16) else FOLD_TOKENS
         self._start_cpu_process_group()
         super().__post_init__()   # sets the devices up (TrainingArguments.device): after the group exists
 
@@ -391,6 +405,8 @@ class RICOLConfig(TrainingArguments):
         check(_number(self.kl_coef) and self.kl_coef >= 0, f"kl_coef must be >= 0, got {self.kl_coef!r}")
         check(isinstance(self.update_chunk_size, int) and self.update_chunk_size >= 0,
               f"update_chunk_size must be an integer >= 0 (0: the micro-batch in one pass), got {self.update_chunk_size!r}")
+        check(self.update_fold_tokens is None or (isinstance(self.update_fold_tokens, int) and self.update_fold_tokens >= 0),
+              f"update_fold_tokens must be None or an integer >= 0 (0: a row per state), got {self.update_fold_tokens!r}")
         check(self.loss_type in LOSS_TYPES, f"loss_type must be one of {LOSS_TYPES}, got {self.loss_type!r}")
         check(self.advantage_estimator in ADVANTAGE_ESTIMATORS,
               f"advantage_estimator must be one of {ADVANTAGE_ESTIMATORS}, got {self.advantage_estimator!r}")

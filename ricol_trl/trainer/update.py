@@ -104,16 +104,18 @@ def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[tor
     prompts = [r["prompt_ids"] for r in rows]
     kl = None
     if args.loss_type == "target":
-        logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature, share_prefix)
+        logp, valid = packed_action_logprobs(model, prompts, [r["action_ids"] for r in rows], temperature, share_prefix,
+                                             args.update_fold_tokens)
         loss = target_loss(logp, pad_rows([r["weights"] for r in rows], logp), valid)
         if args.kl_coef > 0:
             with reference_model(model) as reference:
                 logp_ref, _ = packed_action_logprobs(reference, prompts, [r["action_ids"] for r in rows], temperature,
-                                                     share_prefix)
+                                                     share_prefix, args.update_fold_tokens)
             kl = action_set_kl(logp, logp_ref, valid)
     else:
         completions = [r["completion_ids"] for r in rows]
-        logits, targets, mask = completion_token_logits(model, prompts, completions, temperature, share_prefix)
+        logits, targets, mask = completion_token_logits(model, prompts, completions, temperature, share_prefix,
+                                                        args.update_fold_tokens)
         if args.loss_type == "self_distill":
             loss = _distillation_loss(rows, logits, targets, mask, vocabulary_teacher, args)
         else:
@@ -121,7 +123,8 @@ def micro_batch_loss(model, rows: list[dict], args, vocabulary_teacher: list[tor
             loss = token_awr_loss(token_logp, pad_rows([r["weights"] for r in rows], token_logp), mask)
         if args.kl_coef > 0:
             with reference_model(model) as reference:
-                logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature, share_prefix)
+                logits_ref, _, _ = completion_token_logits(reference, prompts, completions, temperature, share_prefix,
+                                                           args.update_fold_tokens)
             kl = token_kl(logits, logits_ref, mask)
     parts = {"distillation_loss" if args.loss_type == "self_distill" else "weighted_nll": loss.detach()}
     if kl is not None:
@@ -166,4 +169,4 @@ def chunked_target_backward(model, rows: list[dict], args, scale: float) -> torc
     (detached, unscaled)."""
     return target_loss_backward(model, [r["prompt_ids"] for r in rows], [r["action_ids"] for r in rows],
                                 [r["weights"] for r in rows], args.rollout_temperature,
-                                chunk_size=args.update_chunk_size, scale=scale)
+                                chunk_size=args.update_chunk_size, scale=scale, fold_tokens=args.update_fold_tokens)
