@@ -213,28 +213,30 @@ def pack_states(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Seq
         raise ValueError("groups must hold every state exactly once")
     targets: list = [None] * len(prompt_tails)
     predictors: list = [None] * len(prompt_tails)
-    segments = []   # (tokens, positions, the spans each token sees, the states in it)
+    # per segment: tokens, positions, the states in it, and what its tokens see as blocks
+    # (first query, last query + 1, first key, last key + 1, causal), in the segment's own positions
+    segments = []
     for group in groups:
         trunk = common_prefix_length([prompt_tails[b] for b in group]) if len(group) > 1 else 0
         tokens = list(prompt_tails[group[0]][:trunk])
         positions = list(range(offset, offset + trunk))
-        sees: list[tuple] = [((0, i + 1),) for i in range(trunk)]   # per token: the spans of the segment it sees
+        blocks = [(0, trunk, 0, trunk, True)]
         for b in group:
-            branch_start = len(tokens)
-            branch = list(prompt_tails[b][trunk:])
-            tokens += branch
+            branch = len(tokens)
+            tokens += prompt_tails[b][trunk:]
             positions += range(offset + trunk, offset + len(prompt_tails[b]))
-            sees += [((0, trunk), (branch_start, branch_start + i + 1)) for i in range(len(branch))]
-            last = len(tokens) - 1      # the prompt's last token predicts each continuation's first
+            end = len(tokens)        # the prompt's last token, end - 1, predicts each continuation's first
+            blocks += [(branch, end, 0, trunk, False), (branch, end, branch, end, True)]
             targets[b], predictors[b] = [], []
             for completion in completions[b]:
                 begin = len(tokens)
                 tokens += completion
                 positions += range(offset + len(prompt_tails[b]), offset + len(prompt_tails[b]) + len(completion))
-                sees += [((0, trunk), (branch_start, last + 1), (begin, begin + i + 1)) for i in range(len(completion))]
-                predictors[b].append([last] + list(range(begin, begin + len(completion) - 1)))
+                stop = len(tokens)
+                blocks += [(begin, stop, 0, trunk, False), (begin, stop, branch, end, False), (begin, stop, begin, stop, True)]
+                predictors[b].append([end - 1] + list(range(begin, stop - 1)))
                 targets[b].append(list(completion))
-        segments.append((tokens, positions, sees, group))
+        segments.append((tokens, positions, blocks, group))
 
     row_of_segment, starts, row_lengths = [], [], []
     for tokens, *_ in segments:
@@ -251,13 +253,15 @@ def pack_states(prompt_tails: Sequence[Sequence[int]], completions: Sequence[Seq
     position_ids = torch.zeros(rows, length, dtype=torch.long)
     allowed = torch.zeros(rows, length, offset + length, dtype=torch.bool)
     allowed[:, :, :offset] = True
+    causal = torch.ones(length, length, dtype=torch.bool).tril()
     row_of = [0] * len(prompt_tails)
-    for (tokens, positions, sees, group), r, at in zip(segments, row_of_segment, starts):
+    for (tokens, positions, blocks, group), r, at in zip(segments, row_of_segment, starts):
         input_ids[r, at : at + len(tokens)] = torch.tensor(tokens)
         position_ids[r, at : at + len(tokens)] = torch.tensor(positions)
-        for i, spans in enumerate(sees):
-            for begin, end in spans:
-                allowed[r, at + i, offset + at + begin : offset + at + end] = True
+        for q0, q1, k0, k1, is_causal in blocks:
+            if q1 > q0 and k1 > k0:
+                block = causal[: q1 - q0, : k1 - k0] if is_causal else True
+                allowed[r, at + q0 : at + q1, offset + at + k0 : offset + at + k1] = block
         for b in group:
             row_of[b] = r
             predictors[b] = [[at + p for p in preds] for preds in predictors[b]]
