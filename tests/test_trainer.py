@@ -962,6 +962,22 @@ def test_the_readme_main_job_config_runs_as_written(tmp_path, capsys):
     run_example_shrunk(ROOT / "examples" / "train_babyai_goto.yaml", tmp_path / "run", capsys)
 
 
+def assert_trained_alike(first, second):
+    """Two trainers' runs reached the same adapter: the same losses step by step (fp32), and LoRA B
+    weights apart by under 1 % of how far the adapter moved. The paths compared give the same
+    gradient to 1e-5 per micro-batch (tests/test_losses.py); over a run, Adam divides by the
+    gradients' running scale, which lifts float rounding in near-zero gradients to a step's size,
+    hence the relative bound."""
+    losses_of = lambda t: [h["weighted_nll"] for h in t.state.log_history if "weighted_nll" in h]  # noqa: E731
+    assert_close(torch.tensor(losses_of(second)), torch.tensor(losses_of(first)), fp32=1e-5, precision="fp32")
+    a, _ = split_state(first.model)
+    b, _ = split_state(second.model)
+    moved = sum((w ** 2).sum().item() for n, w in a.items() if "lora_B" in n) ** 0.5
+    apart = sum(((a[n] - b[n]) ** 2).sum().item() for n in a if "lora_B" in n) ** 0.5
+    assert moved > 0.05 and apart < 0.01 * moved   # measured: 0.28 and 3e-4
+    assert max((a[n] - b[n]).abs().max().item() for n in a) < 1e-3
+
+
 def test_a_folded_update_trains_the_adapter_a_row_per_state_update_trains(tmp_path):
     runs = {}
     for fold in (0, 4096):
@@ -975,13 +991,7 @@ def test_a_folded_update_trains_the_adapter_a_row_per_state_update_trains(tmp_pa
         runs[fold] = (trainer, shapes)
     # with gradients, a row per state (rows = states of the micro-batch) or all states in one row
     assert max(rows for rows, _ in runs[0][1]) > 1 and {rows for rows, _ in runs[4096][1]} == {1}
-    losses_of = lambda t: [h["weighted_nll"] for h in t.state.log_history if "weighted_nll" in h]  # noqa: E731
-    assert_close(torch.tensor(losses_of(runs[4096][0])), torch.tensor(losses_of(runs[0][0])), fp32=1e-5, precision="fp32")
-    a, _ = split_state(runs[0][0].model)
-    b, _ = split_state(runs[4096][0].model)
-    moved = sum((w ** 2).sum().item() for n, w in a.items() if "lora_B" in n) ** 0.5
-    apart = sum(((a[n] - b[n]) ** 2).sum().item() for n in a if "lora_B" in n) ** 0.5
-    assert moved > 0.05 and apart < 0.01 * moved   # float rounding, lifted by Adam (see the chunked test)
+    assert_trained_alike(runs[0][0], runs[4096][0])
     with pytest.raises(ValueError, match="update_fold_tokens"):
         config(tmp_path, update_fold_tokens=-1)
     # by default: folded where the update runs in fp32, a row per state where it runs in bf16
@@ -1002,17 +1012,6 @@ def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):
         trainer.train()
         runs[chunk] = (trainer, len(calls))
     assert runs[0][1] == 0 and runs[2][1] == runs[2][0].state.global_step > 0
-    one_pass, chunked = runs[0][0], runs[2][0]
-    losses_of = lambda t: [h["weighted_nll"] for h in t.state.log_history if "weighted_nll" in h]  # noqa: E731
-    assert_close(torch.tensor(losses_of(chunked)), torch.tensor(losses_of(one_pass)), fp32=1e-5, precision="fp32")
-    a, _ = split_state(one_pass.model)
-    b, _ = split_state(chunked.model)
-    # The two paths' gradients agree to 1e-5 per micro-batch (tests/test_losses.py); over a run, Adam
-    # divides by the gradients' running scale, which lifts float rounding in near-zero gradients
-    # to a step's size, so the weights are compared relative to how far the adapter moved.
-    moved = sum((w ** 2).sum().item() for n, w in a.items() if "lora_B" in n) ** 0.5
-    apart = sum(((a[n] - b[n]) ** 2).sum().item() for n in a if "lora_B" in n) ** 0.5
-    assert moved > 0.05 and apart < 0.01 * moved   # measured: 0.28 and 3e-4
-    assert max((a[n] - b[n]).abs().max().item() for n in a) < 1e-3
+    assert_trained_alike(runs[0][0], runs[2][0])
     with pytest.raises(ValueError, match="update_chunk_size"):
         config(tmp_path, update_chunk_size=-1)
