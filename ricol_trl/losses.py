@@ -44,7 +44,6 @@ from typing import Sequence
 import torch
 
 from .scoring import (
-    FOLD_TOKENS,
     attention_mask_for,
     cache_argument,
     common_prefix_length,

@@ -68,11 +68,7 @@ def update_step(model, prompt_ids, action_ids, fold_tokens: int, precision: str)
 
 def prepared(args):
     """The LoRA model (a non-zero adapter, as after a first update) and the N states' token ids."""
-    model, tokenizer = lora_model(args.model)
-    torch.manual_seed(args.seed)
-    for name, parameter in model.named_parameters():
-        if "lora_B" in name:
-            torch.nn.init.normal_(parameter, std=0.01)
+    model, tokenizer = lora_model(args.model, moved_seed=args.seed)
     scorer = ActionScorer(model, tokenizer, precision=args.precision)
     prompts, actions, prompt_ids, action_ids = collect_states(tokenizer, scorer, args.states, args.history_window, args.seed)
     return model, tokenizer, prompts, actions, prompt_ids, action_ids

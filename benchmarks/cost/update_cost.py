@@ -65,14 +65,22 @@ def scoring_forward(scorer: ActionScorer, prompts, actions) -> float:
     return (time.perf_counter() - start) / len(prompts)
 
 
-def lora_model(name: str):
+def lora_model(name: str, moved_seed: int | None = None):
     """``(model, tokenizer)``: the model called ``name`` (``"default"``: SmolLM2-135M-Instruct) in
-    fp32 with the README recipe's LoRA (r=8, alpha=16, every linear layer)."""
+    fp32 with the README recipe's LoRA (r=8, alpha=16, every linear layer). With ``moved_seed``
+    the LoRA B weights are drawn from N(0, 0.01^2) with that torch seed: an adapter that is not
+    zero, as after a first update (a zero B gives the base model's function)."""
     from peft import LoraConfig, get_peft_model
 
     model, tokenizer = load_model(None if name == "default" else name, dtype=torch.float32)
     config = LoraConfig(r=8, lora_alpha=16, target_modules="all-linear", lora_dropout=0.0, task_type="CAUSAL_LM")
-    return get_peft_model(model, config), tokenizer
+    model = get_peft_model(model, config)
+    if moved_seed is not None:
+        torch.manual_seed(moved_seed)
+        for parameter_name, parameter in model.named_parameters():
+            if "lora_B" in parameter_name:
+                parameter.data.normal_(0.0, 0.01)
+    return model, tokenizer
 
 
 def update_step(model, prompt_ids, action_ids, share_prefix: bool):

@@ -75,11 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    model, tokenizer = lora_model(args.model)
-    torch.manual_seed(args.seed)
-    for name, parameter in model.named_parameters():   # a LoRA that is not zero, as after the first update
-        if "lora_B" in name:
-            parameter.data.normal_(0.0, 0.01)
+    model, tokenizer = lora_model(args.model, moved_seed=args.seed)   # a LoRA that is not zero
     _, _, prompt_ids, action_ids = collect_states(tokenizer, ActionScorer(model, tokenizer), args.states, 0, args.seed)
     model.train()
     rounds = []
