@@ -68,6 +68,9 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
                              "RICOLConfig; give the training run's)")
     parser.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of acting greedily")
+    parser.add_argument("--loop-escape", action="store_true",
+                        help="greedy, but at an observation already seen in the episode take the most likely action "
+                             "taken least often there (RolloutSettings.loop_escape); episodes then play to the cap")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
                         help="scoring precision (default auto: bf16 where the hardware runs it natively, else fp32; "
                              "$RICOL_TRL_PRECISION forces what auto means)")
@@ -503,6 +506,9 @@ def _check_eval_before_loading(args: argparse.Namespace, envs: list[str]) -> Non
         check_history_window(args.history_window)
     except ValueError as error:
         raise SystemExit(f"ricol-trl eval: --history-window: {error}") from None
+    if args.loop_escape and (args.sample or args.policy != "scoring"):
+        raise SystemExit("ricol-trl eval: --loop-escape re-ranks a greedy scoring policy's actions; drop --sample "
+                         "and use --policy scoring (the default)")
     if args.policy != "random":
         _check_path_flag("eval", "--model", args.model, _MODEL_FIX)
         if args.adapter:
@@ -558,8 +564,10 @@ def run_eval(args: argparse.Namespace) -> dict:
                 precision=args.precision, batch_size=args.batch_size,
             )
     loaded = time.perf_counter()
-    # stop_on_repeat: a greedy cycle ends as it would at the step cap, only sooner
-    settings = RolloutSettings(greedy=not args.sample, stop_on_repeat=not args.sample,
+    # stop_on_repeat: a greedy cycle ends as it would at the step cap, only sooner (not with
+    # loop_escape, whose memory changes at every step)
+    settings = RolloutSettings(greedy=not args.sample, stop_on_repeat=not args.sample and not args.loop_escape,
+                               loop_escape=args.loop_escape,
                                max_episode_steps=args.max_episode_steps, progress=not args.no_progress)
     dataset = collect_rollouts(policy, envs, num_episodes=args.episodes, num_envs=args.num_envs, seed=args.seed,
                                prompter=prompter, settings=settings)
@@ -574,6 +582,7 @@ def run_eval(args: argparse.Namespace) -> dict:
         policy=args.policy,
         precision=policy.scorer.precision if isinstance(policy, ScoringPolicy) else None,   # "auto" resolved
         greedy=not args.sample,
+        loop_escape=args.loop_escape,
         steps=len(dataset),
         load_seconds=round(loaded - started, 2),
         rollout_seconds=round(finished - loaded, 2),

@@ -215,6 +215,15 @@ class RolloutSettings:
             so the episode's success and return are what playing it out would give (up to exact
             ties in the scores), at a fraction of the cost; its length counts the steps played.
             Environments that report no state are played out.
+        loop_escape (`bool`, defaults to `False`):
+            greedy only: the agent remembers, for each observation text of the episode, how often
+            it took each action there, and takes the most likely action among those taken least
+            often at the current observation. At a first sight that is the argmax; at an
+            observation seen before it is the best action not yet tried there, so a policy of the
+            observation alone cannot repeat one cycle forever. Still deterministic, and what it
+            remembers is what the agent saw and did (no hidden state). Decisions without
+            log-probabilities (:class:`GenerationPolicy`) are kept as they are. Excludes
+            ``stop_on_repeat`` (the memory changes at every step, so no state repeats).
         max_episode_steps (`int`, *optional*):
             hard cap (truncates) on top of the environment's own limit.
         gamma (`float`, defaults to `1.0`):
@@ -235,6 +244,7 @@ class RolloutSettings:
 
     greedy: bool = False
     stop_on_repeat: bool = False
+    loop_escape: bool = False
     max_episode_steps: int | None = None
     gamma: float = 1.0
     max_env_failures: int = 10
@@ -245,6 +255,11 @@ class RolloutSettings:
     def __post_init__(self):
         if self.stop_on_repeat and not self.greedy:
             raise ValueError("stop_on_repeat needs greedy=True: a sampling policy can leave a repeated state")
+        if self.loop_escape and not self.greedy:
+            raise ValueError("loop_escape needs greedy=True: it changes which action a greedy policy takes")
+        if self.loop_escape and self.stop_on_repeat:
+            raise ValueError("loop_escape and stop_on_repeat exclude each other: with loop_escape a repeated state "
+                             "is met with another action, not a cycle; set stop_on_repeat=False")
         if self.max_episode_steps is not None and not self.max_episode_steps >= 1:
             raise ValueError(f"max_episode_steps must be None (the environment's own limit) or >= 1, "
                              f"got {self.max_episode_steps!r}")
@@ -266,6 +281,7 @@ class _Slot:
     rows: list = field(default_factory=list)
     decisions: list = field(default_factory=list)
     seen: set = field(default_factory=set)     # (state, prompt) keys already acted on, for stop_on_repeat
+    tries: dict = field(default_factory=dict)  # observation -> times each action was taken there, for loop_escape
 
 
 @dataclass
@@ -389,6 +405,23 @@ class _Episodes:
             prompts.append(prompt)
             action_sets.append(list(slot.env.actions or []))
         return live, prompts, action_sets
+
+    def escape_loop(self, slot_index: int, decision: Decision) -> Decision:
+        """``RolloutSettings.loop_escape``: the decision's most likely action among those taken
+        least often at the slot's current observation in this episode (the argmax at a first
+        sight), recorded as taken."""
+        if not decision.logprobs or decision.fallback:
+            return decision
+        slot = self.slots[slot_index]
+        counts = slot.tries.setdefault(slot.observation, [0] * len(decision.logprobs))
+        usable = [a for a, lp in enumerate(decision.logprobs) if lp > float("-inf")] or list(range(len(counts)))
+        # fewest tries first, then the policy's preference, then the lower index (torch.argmax's tie rule)
+        index = min(usable, key=lambda a: (counts[a], -decision.logprobs[a], a))
+        counts[index] += 1
+        if index == decision.index:
+            return decision
+        action_set = list(slot.env.actions)
+        return Decision(action_set[index], index, decision.logprobs)
 
     def play(self, slot_index: int, prompt: list[dict], action_set: list[str], decision: Decision) -> None:
         """Step the slot's environment with ``decision`` and record the row; an environment that
@@ -530,6 +563,8 @@ def run_rollouts(policy, envs: EnvSpec | Sequence[EnvSpec], num_episodes: int, *
             if not live:
                 continue
             decisions = policy.act(prompts, action_sets, greedy=settings.greedy)
+            if settings.loop_escape:
+                decisions = [book.escape_loop(i, d) for i, d in zip(live, decisions)]
             total_steps += len(live)
             if bar is not None:
                 # episodes finish all at once when they run to the step limit: show steps too

@@ -186,6 +186,13 @@ def test_eval_negative_history_window_before_loading(tmp_path, loads):
     assert loads == []
 
 
+def test_eval_loop_escape_without_greedy_scoring_before_loading(tmp_path, loads):
+    for extra in (["--sample"], ["--policy", "generation"]):
+        with pytest.raises(SystemExit, match=r"^ricol-trl eval: --loop-escape re-ranks a greedy scoring policy's actions"):
+            main(eval_argv(tmp_path, "--loop-escape", *extra))
+    assert loads == []
+
+
 def test_eval_unwritable_output_dir_before_loading(tmp_path, loads):
     with pytest.raises(SystemExit, match=r"^ricol-trl eval: --output-dir '.*file/out' is not writable"):
         main(eval_argv(tmp_path, "--output-dir", unwritable(tmp_path)))

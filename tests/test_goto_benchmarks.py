@@ -223,6 +223,32 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
     assert again["conditions"] == result["conditions"]
 
 
+@pytest.mark.slow
+def test_loop_escape_evaluates_each_adapter_and_the_untrained_model_both_ways_and_resumes(tmp_path):
+    fresh_block, bench = load_benchmark("learning/fresh_block"), load_benchmark("learning/loop_escape")
+    train = ["--model", "tiny", "--seeds", "0,1", "--episodes", "2", "--conditions", "fp32", "--eval-precisions", "fp32",
+             "--workdir", str(tmp_path / "w"), "--output", str(tmp_path / "fb.json")]
+    train += [f"--train-arg={flag}" for flag in ("--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs",
+                                                "2", "--max_episode_steps", "3", "--agreement_states", "4")]
+    fresh_block.main(train)
+    argv = ["--model", "tiny", "--env", "babyai/goto", "--runs", str(tmp_path / "w/fp32"), "--seeds", "0,1",
+            "--episodes", "2", "--precision", "fp32", "--output", str(tmp_path / "le.json")]
+    result = bench.main(argv)
+    assert [s["seed"] for s in result["seeds"]] == [0, 1] and set(result["untrained"]) == {"greedy", "loop_escape"}
+    for seed in (0, 1):
+        plain = json.loads((tmp_path / f"w/fp32/seed{seed}/eval_test_fp32/summary.json").read_text())
+        escape = json.loads((tmp_path / f"w/fp32/seed{seed}/eval_test_fp32_loop_escape/summary.json").read_text())
+        assert escape["loop_escape"] and not plain.get("loop_escape") and escape["adapter"] == plain["adapter"]
+        assert escape["seeds"] == [1_000_000, 1_000_001]
+    untrained = json.loads((tmp_path / "w/fp32/untrained_babyai_goto/eval_test_fp32_loop_escape/summary.json").read_text())
+    assert untrained["adapter"] is None and untrained["loop_escape"]
+    assert result["summary"]["loop_escape"]["rates"] == [s["loop_escape"]["success"] for s in result["seeds"]]
+    assert "paired_loop_escape_minus_greedy" in result
+    stamp = (tmp_path / "w/fp32/seed1/eval_test_fp32_loop_escape/summary.json").stat().st_mtime
+    assert bench.main(argv)["seeds"] == result["seeds"]   # finished evaluations are kept
+    assert (tmp_path / "w/fp32/seed1/eval_test_fp32_loop_escape/summary.json").stat().st_mtime == stamp
+
+
 def test_fresh_block_pairs_conditions_by_the_seeds_both_evaluated():
     paired = load_benchmark("learning/fresh_block").paired_differences
     seeds = lambda rates: [{"seed": s, "test_success": {"bf16": r}} for s, r in rates.items()]  # noqa: E731

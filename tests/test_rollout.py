@@ -402,3 +402,54 @@ def test_paired_seed_difference_is_the_t_interval_of_the_per_seed_differences():
         paired_seed_difference([0.5, 0.6], [0.5])
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         paired_seed_difference([0.5, 60.0], [0.5, 0.6])
+
+
+class _FixedPreferencePolicy:
+    """Greedy on fixed log-probabilities, whatever it sees: "turn left" first, then the rest in order
+    (a policy of the observation alone at its most stubborn: plain greedy play spins in place)."""
+
+    def act(self, prompts, action_sets, greedy: bool = False):
+        decisions = []
+        for actions in action_sets:
+            logprobs = [-0.1 - a for a in range(len(actions))]
+            decisions.append(Decision(actions[0], 0, logprobs))
+        return decisions
+
+
+def test_loop_escape_takes_the_best_action_least_tried_at_a_seen_observation():
+    seeds = list(range(300, 306))
+    kwargs = dict(num_episodes=len(seeds), num_envs=3, seeds=seeds, prompter=WindowedPrompter(history_window=0))
+    plain = collect_rollouts(_FixedPreferencePolicy(), "babyai/goto", settings=RolloutSettings(greedy=True, progress=False),
+                             **kwargs)
+    escaped = collect_rollouts(_FixedPreferencePolicy(), "babyai/goto", **kwargs,
+                               settings=RolloutSettings(greedy=True, loop_escape=True, progress=False))
+    again = collect_rollouts(_FixedPreferencePolicy(), "babyai/goto", **kwargs,
+                             settings=RolloutSettings(greedy=True, loop_escape=True, progress=False))
+    assert set(plain["action"]) == {"turn left"}                  # plain greedy: spins until the cap
+    assert escaped["action"] == again["action"]                   # still deterministic
+    for rows in episodes(escaped).values():
+        steps = [escaped[r] for r in rows]
+        tries: dict[str, list[int]] = {}
+        for row in steps:
+            counts = tries.setdefault(row["observation"], [0] * len(row["actions"]))
+            fewest = min(counts)
+            # the most likely (lowest index here) of the actions taken least often at this observation
+            assert row["action_index"] == counts.index(fewest)
+            assert row["action"] == row["actions"][row["action_index"]]
+            counts[row["action_index"]] += 1
+        first_sights = {}
+        for row in steps:
+            first_sights.setdefault(row["observation"], row["action"])
+        assert set(first_sights.values()) == {"turn left"}        # a first sight takes the argmax
+    def visited(data):   # distinct (episode, pose) pairs: the spin visits 4 per episode
+        return len({(r["seed"], json.dumps({k: v for k, v in json.loads(r["env_state"]).items() if k != "step"},
+                                           sort_keys=True)) for r in data})
+
+    assert set(escaped["action"]) > {"turn left"} and visited(escaped) > visited(plain)
+
+
+def test_loop_escape_is_checked_when_made():
+    with pytest.raises(ValueError, match="loop_escape needs greedy=True"):
+        RolloutSettings(loop_escape=True)
+    with pytest.raises(ValueError, match="exclude each other.*stop_on_repeat=False"):
+        RolloutSettings(greedy=True, loop_escape=True, stop_on_repeat=True)
