@@ -22,7 +22,7 @@ from ricol_trl.models import make_tiny_model
 from ricol_trl.reflectors import BabyAIHindsightReflector, KeyDoorHindsightReflector
 from ricol_trl.ricl import add_advantages
 from ricol_trl.prompts import WindowedPrompter
-from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts
+from ricol_trl.rollout import RandomPolicy, RolloutSettings, collect_rollouts, run_rollouts
 from ricol_trl.scoring import FOLD_TOKENS, ActionScorer, encode_prompt
 
 pytestmark = pytest.mark.precision   # CI runs this file under fp32 and bf16
@@ -1015,3 +1015,24 @@ def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):
     assert_trained_alike(runs[0][0], runs[2][0])
     with pytest.raises(ValueError, match="update_chunk_size"):
         config(tmp_path, update_chunk_size=-1)
+
+
+def test_eval_loop_escape_plays_evaluations_with_loop_escape_and_training_as_before(tmp_path, monkeypatch):
+    from ricol_trl.trainer import ricol_trainer
+
+    played = []
+
+    def recording(*args, settings=None, **kwargs):
+        played.append(settings)
+        return run_rollouts(*args, settings=settings, **kwargs)
+
+    monkeypatch.setattr(ricol_trainer, "run_rollouts", recording)
+    trainer = trainer_for(tmp_path, eval_loop_escape=True, eval_max_episode_steps=6)
+    trainer.train()
+    metrics = trainer.evaluate()
+    training, evaluation = played[0], played[-1]
+    assert not training.greedy and not training.loop_escape
+    assert evaluation.greedy and evaluation.loop_escape and not evaluation.stop_on_repeat
+    # no stop on a repeated state: an unsuccessful evaluation episode runs to its cap
+    assert metrics["eval_success_rate"] > 0 or metrics["eval_mean_length"] == 6
+    assert not config(tmp_path).eval_loop_escape   # off by default: evaluations stop on a repeated state

@@ -180,6 +180,10 @@ class RICOLConfig(TrainingArguments):
         eval_max_episode_steps (`int` or `None`, defaults to `None`): cap on evaluation episodes;
             ``None`` plays them to the environment's own step cap (64 for BabyAI goto, as in
             BALROG), so figures compare with published ones.
+        eval_loop_escape (`bool`, defaults to `False`): play the evaluation episodes greedily with
+            loop escape (:class:`~ricol_trl.rollout.RolloutSettings` ``loop_escape``: at an
+            observation already seen in the episode, the most likely action taken least often
+            there); they then play to the cap instead of ending on a repeated state.
         eval_every_iterations (`int`, defaults to `0`): run :meth:`evaluate` after every N-th
             iteration's update and after the last one (a point on the learning curve each time);
             0 never evaluates during training.
@@ -307,6 +311,8 @@ class RICOLConfig(TrainingArguments):
     eval_episodes: int = field(default=8, metadata={"help": "Greedy evaluation episodes."})
     eval_seed: int = field(default=100_000, metadata={"help": "Base reset seed of evaluation episodes."})
     eval_max_episode_steps: int | None = field(default=None, metadata={"help": "Cap on evaluation episodes (None: the environment's own)."})
+    eval_loop_escape: bool = field(default=False, metadata={"help": "Greedy evaluation with loop escape: at an observation "
+                                                                    "seen before in the episode, the best action least tried there."})
     eval_every_iterations: int = field(default=0, metadata={"help": "Evaluate after every N-th iteration and the last (0: never)."})
     agreement_states: int = field(default=0, metadata={"help": "Held-out states for the expert-agreement metric (0: off)."})
     scoring_batch_size: int = field(default=16, metadata={"help": "States per scoring forward."})

@@ -276,7 +276,9 @@ class RICOLTrainer(Trainer):
         with self.synced.phase():   # a process with no seeds still joins the others' forwards
             if not seeds:
                 return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
-            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy, max_episode_steps=max_episode_steps,
+            escape = greedy and self.args.eval_loop_escape   # greedy rollouts are the evaluations
+            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy and not escape, loop_escape=escape,
+                                               max_episode_steps=max_episode_steps,
                                                max_env_failures=self.args.max_env_failures, episode_id_prefix=prefix,
                                                progress=not self.args.disable_tqdm)
             return run_rollouts(ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
