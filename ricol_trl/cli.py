@@ -70,7 +70,7 @@ def _add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample", action="store_true", help="sample actions instead of acting greedily")
     parser.add_argument("--loop-escape", action="store_true",
                         help="greedy, but at an observation already seen in the episode take the most likely action "
-                             "taken least often there (RolloutSettings.loop_escape); episodes then play to the cap")
+                             "taken least often there (RolloutSettings.loop_escape)")
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
                         help="scoring precision (default auto: bf16 where the hardware runs it natively, else fp32; "
                              "$RICOL_TRL_PRECISION forces what auto means)")
@@ -564,9 +564,8 @@ def run_eval(args: argparse.Namespace) -> dict:
                 precision=args.precision, batch_size=args.batch_size,
             )
     loaded = time.perf_counter()
-    # stop_on_repeat: a greedy cycle ends as it would at the step cap, only sooner (not with
-    # loop_escape, whose memory changes at every step)
-    settings = RolloutSettings(greedy=not args.sample, stop_on_repeat=not args.sample and not args.loop_escape,
+    # stop_on_repeat: a greedy cycle ends as it would at the step cap, only sooner
+    settings = RolloutSettings(greedy=not args.sample, stop_on_repeat=not args.sample,
                                loop_escape=args.loop_escape,
                                max_episode_steps=args.max_episode_steps, progress=not args.no_progress)
     dataset = collect_rollouts(policy, envs, num_episodes=args.episodes, num_envs=args.num_envs, seed=args.seed,

@@ -211,19 +211,22 @@ class RolloutSettings:
         stop_on_repeat (`bool`, defaults to `False`):
             greedy only: end an episode (truncated, unsuccessful) as soon as the environment's state
             (``info["state"]`` without its step counter) and the prompt are both the same as at an
-            earlier step of it. A greedy policy then repeats the same cycle up to the step limit,
-            so the episode's success and return are what playing it out would give (up to exact
-            ties in the scores), at a fraction of the cost; its length counts the steps played.
-            Environments that report no state are played out.
+            earlier step of it -- with ``loop_escape``, and what the agent remembers too. A greedy
+            policy then repeats the same cycle up to the step limit, so the episode's success and
+            return are what playing it out would give (up to exact ties in the scores), at a
+            fraction of the cost; its length counts the steps played. Environments that report no
+            state are played out.
         loop_escape (`bool`, defaults to `False`):
             greedy only: the agent remembers, for each observation text of the episode, how often
             it took each action there, and takes the most likely action among those taken least
             often at the current observation. At a first sight that is the argmax; at an
-            observation seen before it is the best action not yet tried there, so a policy of the
-            observation alone cannot repeat one cycle forever. Still deterministic, and what it
-            remembers is what the agent saw and did (no hidden state). Decisions without
-            log-probabilities (:class:`GenerationPolicy`) are kept as they are. Excludes
-            ``stop_on_repeat`` (the memory changes at every step, so no state repeats).
+            observation seen before it is the best action not yet tried there, and once all were
+            tried the round starts again, so a policy of the observation alone cannot repeat one
+            short cycle forever. Still deterministic, and what it remembers is what the agent saw
+            and did (no hidden state). Decisions without log-probabilities
+            (:class:`GenerationPolicy`) are kept as they are. Since the choice at a view depends
+            only on where its round stands (each action's tries less the fewest), ``stop_on_repeat``
+            compares that too: an episode ends when a state recurs with every round where it was.
         max_episode_steps (`int`, *optional*):
             hard cap (truncates) on top of the environment's own limit.
         gamma (`float`, defaults to `1.0`):
@@ -257,9 +260,6 @@ class RolloutSettings:
             raise ValueError("stop_on_repeat needs greedy=True: a sampling policy can leave a repeated state")
         if self.loop_escape and not self.greedy:
             raise ValueError("loop_escape needs greedy=True: it changes which action a greedy policy takes")
-        if self.loop_escape and self.stop_on_repeat:
-            raise ValueError("loop_escape and stop_on_repeat exclude each other: with loop_escape a repeated state "
-                             "is met with another action, not a cycle; set stop_on_repeat=False")
         if self.max_episode_steps is not None and not self.max_episode_steps >= 1:
             raise ValueError(f"max_episode_steps must be None (the environment's own limit) or >= 1, "
                              f"got {self.max_episode_steps!r}")
@@ -282,6 +282,7 @@ class _Slot:
     decisions: list = field(default_factory=list)
     seen: set = field(default_factory=set)     # (state, prompt) keys already acted on, for stop_on_repeat
     tries: dict = field(default_factory=dict)  # observation -> times each action was taken there, for loop_escape
+    usable: dict = field(default_factory=dict)  # observation -> the actions loop_escape chooses among there
 
 
 @dataclass
@@ -305,6 +306,18 @@ class Rollout:
     dropped: list[DroppedEpisode]
     fallbacks: int
     decisions: dict[str, list[Decision]] = field(default_factory=dict)
+
+
+def _rounds(slot: _Slot) -> tuple:
+    """Where loop escape's round of the actions stands at each view of the slot's episode: each
+    usable action's tries less the fewest. With the policy's ranking at a view fixed, this is all
+    of the agent's memory that its next choices depend on (``stop_on_repeat`` compares it)."""
+    rounds = []
+    for view, counts in slot.tries.items():
+        usable = slot.usable[view]
+        fewest = min(counts[a] for a in usable)
+        rounds.append((view, tuple(counts[a] - fewest for a in usable)))
+    return tuple(sorted(rounds))
 
 
 class _Episodes:
@@ -395,7 +408,8 @@ class _Episodes:
                 continue
             prompt = prompter.prompt(slot.env, slot.observation, slot.history, len(slot.rows))
             if self.settings.stop_on_repeat and isinstance(slot.state, dict):
-                key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt))
+                key = (state_json({k: v for k, v in slot.state.items() if k != "step"}), repr(prompt),
+                       _rounds(slot) if self.settings.loop_escape else None)
                 if key in slot.seen:
                     slot.rows[-1]["truncated"] = True
                     self.end(i, success=False)
@@ -415,6 +429,7 @@ class _Episodes:
         slot = self.slots[slot_index]
         counts = slot.tries.setdefault(slot.observation, [0] * len(decision.logprobs))
         usable = [a for a, lp in enumerate(decision.logprobs) if lp > float("-inf")] or list(range(len(counts)))
+        slot.usable[slot.observation] = usable
         # fewest tries first, then the policy's preference, then the lower index (torch.argmax's tie rule)
         index = min(usable, key=lambda a: (counts[a], -decision.logprobs[a], a))
         counts[index] += 1

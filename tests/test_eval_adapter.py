@@ -75,7 +75,7 @@ def test_eval_reads_a_config_file_and_flags_override_it(tmp_path, capsys):
         main(["eval", "--config", str(config)])
 
 
-def test_eval_loop_escape_plays_to_the_cap_and_says_so(tmp_path):
+def test_eval_loop_escape_is_recorded_and_changes_the_play(tmp_path):
     import datasets
 
     argv = ["eval", "--model", "tiny", "--env", "babyai/goto", "--episodes", "3", "--num-envs", "3", "--seed", "100000",
@@ -84,8 +84,7 @@ def test_eval_loop_escape_plays_to_the_cap_and_says_so(tmp_path):
     assert main([*argv, "--loop-escape", "--output-dir", str(tmp_path / "escape")]) == 0
     plain, escape = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("plain", "escape"))
     assert (plain["loop_escape"], escape["loop_escape"]) == (False, True) and escape["greedy"]
-    rows = datasets.load_from_disk(str(tmp_path / "escape" / "trajectories"))
-    for seed in set(rows["seed"]):
-        episode = rows.filter(lambda r: r["seed"] == seed)
-        # no stop_on_repeat cut: an unsuccessful episode runs to the cap
-        assert episode["episode_success"][0] or len(episode) == 12
+    rows = {d: datasets.load_from_disk(str(tmp_path / d / "trajectories")) for d in ("plain", "escape")}
+    # both start with the argmax; they part where plain greedy play meets an observation again
+    assert [r["action"] for r in rows["plain"] if r["step"] == 0] == [r["action"] for r in rows["escape"] if r["step"] == 0]
+    assert rows["plain"]["action"] != rows["escape"]["action"]

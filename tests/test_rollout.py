@@ -406,12 +406,16 @@ def test_paired_seed_difference_is_the_t_interval_of_the_per_seed_differences():
 
 class _FixedPreferencePolicy:
     """Greedy on fixed log-probabilities, whatever it sees: "turn left" first, then the rest in order
-    (a policy of the observation alone at its most stubborn: plain greedy play spins in place)."""
+    (a policy of the observation alone at its most stubborn: plain greedy play spins in place);
+    with ``usable=k`` only the first k actions have a finite log-probability."""
+
+    def __init__(self, usable: int | None = None):
+        self.usable = usable
 
     def act(self, prompts, action_sets, greedy: bool = False):
         decisions = []
         for actions in action_sets:
-            logprobs = [-0.1 - a for a in range(len(actions))]
+            logprobs = [-0.1 - a if self.usable is None or a < self.usable else float("-inf") for a in range(len(actions))]
             decisions.append(Decision(actions[0], 0, logprobs))
         return decisions
 
@@ -448,8 +452,31 @@ def test_loop_escape_takes_the_best_action_least_tried_at_a_seen_observation():
     assert set(escaped["action"]) > {"turn left"} and visited(escaped) > visited(plain)
 
 
+def test_loop_escape_stops_on_a_repeated_state_and_memory_with_the_outcome_of_playing_it_out():
+    seeds = list(range(300, 312))
+    kwargs = dict(num_episodes=len(seeds), num_envs=4, seeds=seeds, prompter=WindowedPrompter(history_window=0))
+    # the turns only: the agent stays on its cell, and its rounds at the four views come back into step
+    policy = _FixedPreferencePolicy(usable=2)
+    full = collect_rollouts(policy, "babyai/goto", **kwargs,
+                            settings=RolloutSettings(greedy=True, loop_escape=True, progress=False))
+    cut = collect_rollouts(policy, "babyai/goto", **kwargs,
+                           settings=RolloutSettings(greedy=True, loop_escape=True, stop_on_repeat=True, progress=False))
+    full_eps, cut_eps = episodes(full), episodes(cut)
+    shorter = 0
+    for episode in full_eps:
+        a, b = full.select(full_eps[episode]), cut.select(cut_eps[episode])
+        assert a["episode_success"][0] == b["episode_success"][0] and sum(a["reward"]) == sum(b["reward"])
+        assert b["action"] == a["action"][: len(b)]          # the same play, only cut short
+        if len(b) < len(a):
+            shorter += 1
+            assert not b["episode_success"][0] and b["truncated"][-1] and len(a) == 64
+    assert shorter > 0
+    # the repeated state alone is not enough: plain stop_on_repeat would cut the escaping agent far sooner
+    plain_cut = collect_rollouts(policy, "babyai/goto", **kwargs,
+                                 settings=RolloutSettings(greedy=True, stop_on_repeat=True, progress=False))
+    assert len(plain_cut) < len(cut)
+
+
 def test_loop_escape_is_checked_when_made():
     with pytest.raises(ValueError, match="loop_escape needs greedy=True"):
         RolloutSettings(loop_escape=True)
-    with pytest.raises(ValueError, match="exclude each other.*stop_on_repeat=False"):
-        RolloutSettings(greedy=True, loop_escape=True, stop_on_repeat=True)

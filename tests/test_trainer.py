@@ -1017,7 +1017,7 @@ def test_a_chunked_update_trains_the_adapter_a_one_pass_update_trains(tmp_path):
         config(tmp_path, update_chunk_size=-1)
 
 
-def test_eval_loop_escape_plays_evaluations_with_loop_escape_and_training_as_before(tmp_path, monkeypatch):
+def test_eval_loop_escape_plays_the_evaluations_with_loop_escape_and_training_as_before(tmp_path, monkeypatch):
     from ricol_trl.trainer import ricol_trainer
 
     played = []
@@ -1032,7 +1032,6 @@ def test_eval_loop_escape_plays_evaluations_with_loop_escape_and_training_as_bef
     metrics = trainer.evaluate()
     training, evaluation = played[0], played[-1]
     assert not training.greedy and not training.loop_escape
-    assert evaluation.greedy and evaluation.loop_escape and not evaluation.stop_on_repeat
-    # no stop on a repeated state: an unsuccessful evaluation episode runs to its cap
-    assert metrics["eval_success_rate"] > 0 or metrics["eval_mean_length"] == 6
-    assert not config(tmp_path).eval_loop_escape   # off by default: evaluations stop on a repeated state
+    assert evaluation.greedy and evaluation.loop_escape and evaluation.stop_on_repeat
+    assert metrics["eval_episodes"] == 2
+    assert not config(tmp_path).eval_loop_escape   # off by default

@@ -183,7 +183,7 @@ class RICOLConfig(TrainingArguments):
         eval_loop_escape (`bool`, defaults to `False`): play the evaluation episodes greedily with
             loop escape (:class:`~ricol_trl.rollout.RolloutSettings` ``loop_escape``: at an
             observation already seen in the episode, the most likely action taken least often
-            there); they then play to the cap instead of ending on a repeated state.
+            there).
         eval_every_iterations (`int`, defaults to `0`): run :meth:`evaluate` after every N-th
             iteration's update and after the last one (a point on the learning curve each time);
             0 never evaluates during training.

@@ -276,8 +276,8 @@ class RICOLTrainer(Trainer):
         with self.synced.phase():   # a process with no seeds still joins the others' forwards
             if not seeds:
                 return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
-            escape = greedy and self.args.eval_loop_escape   # greedy rollouts are the evaluations
-            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy and not escape, loop_escape=escape,
+            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy,
+                                               loop_escape=greedy and self.args.eval_loop_escape,   # greedy: the evaluations
                                                max_episode_steps=max_episode_steps,
                                                max_env_failures=self.args.max_env_failures, episode_id_prefix=prefix,
                                                progress=not self.args.disable_tqdm)
