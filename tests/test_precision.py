@@ -137,25 +137,20 @@ def test_the_override_reaches_the_trainers_rollout_scoring_and_evaluation(monkey
     assert by_phase["rollout"] == by_phase["evaluation"] == {DTYPES[forced]}
     assert by_phase["icl"] == {DTYPES[critic_resolved]}
     assert by_phase["critic"] == {DTYPES[critic_resolved]}   # pi_k scored by the critic (outside a rollout)
-    # the update autocasts as the policy acts (bf16=None follows the resolved scoring_precision)
-    assert args.bf16 == (forced == "bf16")
-    assert {dtype for _, grad, dtype in seen if grad} == {DTYPES[forced]}
+    # the update stays in fp32 whatever the policy acts in (bf16=False, the default)
+    assert args.bf16 is False
+    assert {dtype for _, grad, dtype in seen if grad} == {None}
     rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows"))
     reused = [p == a[: len(p)] for p, a in zip(rows["logprobs_policy"], rows["action_logprobs"])]
     assert all(reused) == (critic_resolved == forced)   # pi_k is the rollout's only in the same precision
 
 
 @pytest.mark.parametrize("forced", ["fp32", "bf16"])
-def test_the_update_precision_follows_the_acting_precision_unless_set(monkeypatch, tmp_path, forced):
+def test_the_update_stays_in_fp32_whatever_the_acting_precision_unless_set(monkeypatch, tmp_path, forced):
     monkeypatch.setenv(PRECISION_ENV, forced)
     args = RICOLConfig(output_dir=str(tmp_path), report_to=[])
-    assert args.bf16 == (forced == "bf16") and args.mixed_precision == ("bf16" if forced == "bf16" else "no")
-    if not torch.cuda.is_available():   # bf16 on a CPU: TrainingArguments asks for use_cpu, set with it
-        assert args.use_cpu == (forced == "bf16")
-    # a scoring_precision given outright decides, whatever "auto" would be
-    assert RICOLConfig(output_dir=str(tmp_path), report_to=[], scoring_precision="fp32").bf16 is False
+    assert args.bf16 is False and args.mixed_precision == "no"
     # bf16 given outright is kept
-    assert RICOLConfig(output_dir=str(tmp_path), report_to=[], bf16=False).bf16 is False
     assert RICOLConfig(output_dir=str(tmp_path), report_to=[], bf16=True, use_cpu=True).bf16 is True
 
 

@@ -200,13 +200,12 @@ class RICOLConfig(TrainingArguments):
             AVX512-BF16 or AMX), fp32 elsewhere (:func:`ricol_trl.scoring.preferred_precision`;
             ``$RICOL_TRL_PRECISION`` forces it). The precision the policy acts in: rollouts,
             evaluation, the held-out agreement.
-        bf16 (`bool` or `None`, defaults to `None`): the update's forwards and backwards autocast to
-            bf16 (TrainingArguments' ``bf16``; the LoRA weights and the optimizer stay fp32).
-            ``None``: on exactly where the policy acts in bf16 -- ``scoring_precision`` resolved
-            as above -- so a machine that runs bf16 natively trains in it too (1.44x faster
-            updates on an AVX512-BF16 CPU, docs/trainer.md) and one without it stays in fp32
-            (where bf16 is emulated, several times slower). On a CPU-only machine ``use_cpu``
-            is then set, as TrainingArguments asks for bf16 on a CPU. ``True``/``False`` force it.
+        bf16 (`bool`, defaults to `False`): the update's forwards and backwards autocast to bf16
+            (TrainingArguments' ``bf16``; the LoRA weights and the optimizer stay fp32). Off by
+            default, whatever precision the policy acts in: on the README main job, acting in
+            bf16, the bf16 update ended 23 points below the fp32 update on average over the same
+            training seeds (docs/trainer.md, "Precision"), for a 1.44x faster update. On a CPU,
+            ``True`` needs ``use_cpu=True`` (TrainingArguments' rule).
         critic_precision (`str`, defaults to `"auto"`): the precision of the forwards that define
             the training target -- in-context scoring (pi and pi') and pi_k in the target --
             ``"fp32"``, ``"bf16"``, or ``"auto"`` (as above, so by default the same as the
@@ -318,7 +317,7 @@ class RICOLConfig(TrainingArguments):
     scoring_batch_size: int = field(default=16, metadata={"help": "States per scoring forward."})
     scoring_precision: str = field(default="auto", metadata={"help": "'auto', 'fp32' or 'bf16': the precision the policy acts in."})
     critic_precision: str = field(default="auto", metadata={"help": "'fp32', 'bf16' or 'auto': the precision of in-context scoring and of pi_k in the target."})
-    bf16: bool | None = field(default=None, metadata={"help": "bf16 autocast of the update; None: on where the policy acts in bf16 (scoring_precision resolved)."})
+    bf16: bool = field(default=False, metadata={"help": "bf16 autocast of the update (off by default: measured to cost learning; the LoRA weights stay fp32)."})
     score_memo_size: int = field(default=200_000, metadata={"help": "States whose scores are kept and reused by the same scoring function (0: off)."})
     synced_forwards: bool | None = field(default=None, metadata={"help": "Same number of forwards on every process (sharded models); None: on under FSDP/ZeRO-3."})
     save_trajectories: bool = field(default=True, metadata={"help": "Save every iteration's trajectories."})
@@ -346,7 +345,6 @@ class RICOLConfig(TrainingArguments):
             raise ValueError("invalid RICOLConfig: " + "; ".join(errors))
         if self.save_total_limit is not None:   # rotated by RICOLTrainer after the seal, not by the Trainer
             self.sealed_save_total_limit, self.save_total_limit = self.save_total_limit, None
-        self._resolve_update_precision()
         if self.update_fold_tokens is None:   # by measurement: folding pays in fp32, not in bf16
             from ..scoring import FOLD_TOKENS
 
@@ -484,25 +482,6 @@ class RICOLConfig(TrainingArguments):
               f"save_total_limit={self.save_total_limit!r} and sealed_save_total_limit={self.sealed_save_total_limit!r} "
               "are the same setting: give one of them")
         return errors
-
-    def _resolve_update_precision(self) -> None:
-        """``bf16=None``: bf16 autocast of the update where the policy acts in bf16 (the resolved
-        ``scoring_precision``), never beside ``fp16``. Resolved to bf16 on a machine without a CUDA
-        device, it also sets ``use_cpu`` (TrainingArguments refuses bf16 on a CPU without it);
-        a ``bf16=True`` given by the user is left to TrainingArguments' own checks."""
-        if self.bf16 is not None:
-            return
-        import torch
-
-        from ..scoring import preferred_precision
-
-        cuda = torch.cuda.is_available() and not self.use_cpu
-        acting = self.scoring_precision
-        if acting == "auto":
-            acting = preferred_precision("cuda" if cuda else "cpu")
-        self.bf16 = acting == "bf16" and not self.fp16
-        if self.bf16 and not cuda:
-            self.use_cpu = True
 
     def _start_cpu_process_group(self) -> None:
         """Start the process group of a multi-process ``use_cpu`` run with ``ddp_timeout``, before
