@@ -56,6 +56,16 @@ def _run(command: list[str], env_extra: dict, log: Path) -> float:
     return time.perf_counter() - started
 
 
+def eval_on_test_block_command(args, out: Path, precision: str, adapter: Path | None, *extra: str) -> list[str]:
+    """``ricol-trl eval`` of ``adapter`` (``None``: the untrained model) on the ``--episodes``
+    test-block episodes from ``--test-seed``, greedy, acting in ``precision``, into ``out``; ``extra``
+    flags appended (e.g. ``--loop-escape``)."""
+    return [sys.executable, "-m", "ricol_trl.cli", "eval", *(["--adapter", str(adapter)] if adapter is not None else []),
+            "--env", args.env, "--episodes", str(args.episodes), "--num-envs", str(min(args.episodes, 25)),
+            "--seed", str(args.test_seed), "--output-dir", str(out), "--no-progress", "--precision", precision,
+            *(["--model", args.model] if args.model != "default" else []), *extra]
+
+
 def run_one(args, condition: str, seed: int) -> None:
     env_extra, flags = CONDITIONS[condition]
     run_dir = Path(args.workdir) / condition / f"seed{seed}"
@@ -74,10 +84,7 @@ def run_one(args, condition: str, seed: int) -> None:
         out = run_dir / f"eval_test_{precision}"
         if (out / "summary.json").exists():
             continue
-        command = cli + ["eval", "--adapter", str(run_dir), "--env", args.env, "--episodes", str(args.episodes), "--num-envs",
-                         str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--output-dir", str(out),
-                         "--no-progress", "--precision", precision,
-                         *(["--model", args.model] if args.model != "default" else [])]
+        command = eval_on_test_block_command(args, out, precision, run_dir)
         times[f"eval_{precision}_seconds"] = _run(command, env_extra, run_dir / "eval.log")
         times_file.write_text(json.dumps(times))
     print(f"{condition} seed {seed}: done", flush=True)

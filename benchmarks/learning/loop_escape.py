@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fresh_block import _run  # noqa: E402  (sibling scripts, not a package)
+from fresh_block import _run, eval_on_test_block_command  # noqa: E402  (sibling scripts, not a package)
 
 MODES = {"greedy": [], "loop_escape": ["--loop-escape"]}
 
@@ -34,13 +34,8 @@ MODES = {"greedy": [], "loop_escape": ["--loop-escape"]}
 def evaluate(args, out: Path, mode: str, adapter: Path | None) -> dict:
     """The summary of ``ricol-trl eval`` on the test block in ``mode`` (run unless already saved)."""
     if not (out / "summary.json").exists():
-        command = [sys.executable, "-m", "ricol_trl.cli", "eval", "--env", args.env, "--episodes", str(args.episodes),
-                   "--num-envs", str(min(args.episodes, 25)), "--seed", str(args.test_seed), "--precision",
-                   args.precision, "--output-dir", str(out), "--no-progress", *MODES[mode],
-                   *(["--adapter", str(adapter)] if adapter is not None else []),
-                   *(["--model", args.model] if args.model != "default" else [])]
         out.parent.mkdir(parents=True, exist_ok=True)
-        _run(command, {}, out.parent / f"{out.name}.log")
+        _run(eval_on_test_block_command(args, out, args.precision, adapter, *MODES[mode]), {}, out.parent / f"{out.name}.log")
     summary = json.loads((out / "summary.json").read_text())
     return {"success": summary["success_rate"], "mean_length": summary.get("mean_length"),
             "rollout_seconds": summary.get("rollout_seconds")}

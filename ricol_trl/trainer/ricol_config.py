@@ -149,7 +149,7 @@ class RICOLConfig(TrainingArguments):
             and itself only: the same loss and gradient to float rounding, the prefix's keys and
             values expanded to fewer rows. ``0``: a row per state. ``None`` (default):
             :data:`ricol_trl.scoring.FOLD_TOKENS` (1,024) where the update runs in fp32 and ``0``
-            where it runs in bf16 (``bf16``, resolved): measured on the README main job, folding
+            where it runs in bf16 (``bf16=True``): measured on the README main job, folding
             took the fp32 peak resident set from 4.3 to 3.6 GB at the same speed, and in bf16
             raised it (3.6 to 4.0 GB) for 3-5 % more update time (docs/scoring.md, "Folded rows").
 
@@ -203,8 +203,8 @@ class RICOLConfig(TrainingArguments):
         bf16 (`bool`, defaults to `False`): the update's forwards and backwards autocast to bf16
             (TrainingArguments' ``bf16``; the LoRA weights and the optimizer stay fp32). Off by
             default, whatever precision the policy acts in: on the README main job, acting in
-            bf16, the bf16 update ended 23 points below the fp32 update on average over the same
-            training seeds (docs/trainer.md, "Precision"), for a 1.44x faster update. On a CPU,
+            bf16, the bf16 update ended 23.5 points below the fp32 update on average over six
+            paired training seeds (docs/trainer.md, "Precision"), for a 1.44x faster update. On a CPU,
             ``True`` needs ``use_cpu=True`` (TrainingArguments' rule).
         critic_precision (`str`, defaults to `"auto"`): the precision of the forwards that define
             the training target -- in-context scoring (pi and pi') and pi_k in the target --
