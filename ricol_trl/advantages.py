@@ -263,29 +263,48 @@ def ricl_target(
     return log_target if return_log else log_target.exp()
 
 
-def tilted_target(logp_policy: Any, advantages: Any, alpha: float, beta: float = 1.0) -> torch.Tensor:
+def tilted_target(logp_policy: Any, advantages: Any, alpha: float, beta: float = 1.0, *,
+                  logp_base: Any = None, base_anchor: float = 0.0) -> torch.Tensor:
     """The RICOL target for a policy pi_k and advantages measured by another model (a frozen
     in-context critic, e.g. the base model with and without feedback)::
 
-        pi*(.|x) ∝ pi_k(.|x) exp(alpha * A(x, .) / beta)
+        pi*(.|x) ∝ pi_k(.|x)^(1 - eta) pi_base(.|x)^eta exp(alpha * A(x, .) / beta)
 
-    With ``A`` from :func:`ricl_advantages` of pi_k itself this equals :func:`ricl_target`.
+    the maximiser of E_pi[alpha A] - beta [(1 - eta) KL(pi || pi_k) + eta KL(pi || pi_base)]:
+    ``eta = base_anchor`` is the share of the trust region measured from the base model instead of
+    from pi_k. With ``eta = 0`` (default) it is pi_k exp(alpha A / beta), and with ``A`` from
+    :func:`ricl_advantages` of pi_k itself this equals :func:`ricl_target`; with ``eta = 1`` it is
+    the base tilted by the critic's shift, which does not depend on pi_k (with the reference
+    critic and ``alpha = beta = 1``: the base model's own policy with the feedback in its prompt).
 
     Args:
         logp_policy: ``[N, K]`` log pi_k (``-inf`` padding allowed).
         advantages: ``[N, K]`` advantages over the same action sets (0 at padding).
         alpha: the step, ``>= 0``.
         beta: the temperature of the advantages.
+        logp_base: ``[N, K]`` log pi_base over the same action sets (same padding); needed when
+            ``base_anchor > 0``.
+        base_anchor: ``eta`` in ``[0, 1]``.
 
     Returns ``[N, K]`` target probabilities (rows sum to 1; 0 at padding).
     """
     alpha, beta = _check_alpha(alpha), _check_beta(beta)
+    if not (isinstance(base_anchor, (int, float)) and 0.0 <= float(base_anchor) <= 1.0):
+        raise ValueError(f"base_anchor must be a number in [0, 1], got {base_anchor!r}")
     logp = _as_float("logp_policy", logp_policy)
     adv = _as_float("advantages", advantages)
     if logp.shape != adv.shape:
         raise ValueError(f"logp_policy {tuple(logp.shape)} and advantages {tuple(adv.shape)} differ in shape")
     pad = torch.isneginf(logp)
     _check_finite("advantages", adv.masked_fill(pad, 0.0))
+    if base_anchor > 0:
+        if logp_base is None:
+            raise ValueError("base_anchor > 0 needs logp_base, the base model's log-probabilities of the same actions")
+        base = _as_float("logp_base", logp_base)
+        if base.shape != logp.shape:
+            raise ValueError(f"logp_base {tuple(base.shape)} and logp_policy {tuple(logp.shape)} differ in shape")
+        # the padding of both is -inf; elsewhere mix the two log-policies (0 * -inf would be NaN)
+        logp = torch.where(pad, logp, (1.0 - base_anchor) * logp + base_anchor * base.masked_fill(pad, 0.0))
     return torch.log_softmax((logp + alpha * adv / beta).masked_fill(pad, -math.inf), dim=-1).exp()
 
 

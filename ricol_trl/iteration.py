@@ -196,6 +196,7 @@ def build_iteration(data: datasets.Dataset, args, *, reflector: Any, scorers: Sc
         data = ESTIMATION[args.advantage_estimator](data, args, acted)
         weights = training_weights(data, estimator=args.advantage_estimator, loss_type=args.loss_type,
                                    alpha=args.alpha, beta=args.beta, awr_clip=args.awr_clip,
+                                   base_anchor=args.base_anchor,
                                    completion_length=lambda action: len(scorers.policy.completion_ids(action)))
         # a row whose scores held NaN/inf trains with zero weight instead of a NaN loss
         flagged = data["nonfinite_scores"] if "nonfinite_scores" in data.column_names else [False] * len(data)

@@ -7,7 +7,8 @@ the ``train_weights`` column the loss reads (:data:`WEIGHTS_COLUMN`):
 
 * ``loss_type="target"``: pi* over the row's action set (sums to 1) --
   ``ricl``: pi* = normalise(pi^(1 - alpha) pi'^alpha) (:func:`ricl_target`; with
-  ``icl_scorer="reference"``, pi* = normalise(pi_k exp(alpha A / beta)), :func:`tilted_target`);
+  ``icl_scorer="reference"``, pi* = normalise(pi_k^(1 - eta) pi_base^eta exp(alpha A / beta)),
+  :func:`tilted_target`, ``eta = base_anchor``, 0 by default);
   ``expert``: uniform over the state's optimal actions (:func:`expert_target`);
   ``labels``: uniform over the actions the reflector recommended at the state, one per feedback
   sample (``feedback_action``; :func:`expert_target` on them) -- plain distillation of the labels
@@ -40,12 +41,14 @@ WEIGHTS_COLUMN = "train_weights"
 
 
 def training_weights(data: datasets.Dataset, *, estimator: str, loss_type: str, alpha: float, beta: float,
-                     awr_clip: float, completion_length: Callable[[str], int]) -> list[list[float]]:
+                     awr_clip: float, completion_length: Callable[[str], int],
+                     base_anchor: float = 0.0) -> list[list[float]]:
     """The weights of every row of an iteration's scored ``data`` (see the module docstring).
 
     ``completion_length(action)`` is the number of tokens of an action's completion (the
     token-level losses weight each of them; a row whose answer named no action, ``action_index``
-    -1, gets none)."""
+    -1, gets none). ``base_anchor`` is :func:`~ricol_trl.advantages.tilted_target`'s ``eta``, for
+    the reference critic's rows (``logprobs_policy`` beside the critic's ``logprobs_base``)."""
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     if estimator == "expert":
@@ -56,8 +59,12 @@ def training_weights(data: datasets.Dataset, *, estimator: str, loss_type: str, 
         if estimator != "ricl":
             raise ValueError(f"loss_type='target' needs pi* over the action set, which {estimator!r} does not give")
         if "logprobs_policy" in data.column_names:   # icl_scorer="reference": pi_k tilted by the critic's A
-            return [tilted_target(torch.tensor([policy]), torch.tensor([advantages]), alpha, beta)[0].tolist()
-                    for policy, advantages in zip(data["logprobs_policy"], data["advantages"])]
+            return [tilted_target(torch.tensor([policy]), torch.tensor([advantages]), alpha, beta,
+                                  logp_base=torch.tensor([base]), base_anchor=base_anchor)[0].tolist()
+                    for policy, advantages, base in zip(data["logprobs_policy"], data["advantages"], data["logprobs_base"])]
+        if base_anchor:
+            raise ValueError("base_anchor > 0 anchors pi* to the frozen critic's base model: it needs the reference "
+                             "critic's rows (icl_scorer='reference')")
         return [ricl_target(torch.tensor([base]), torch.tensor(icl)[:, None, :], alpha, renormalise=True)[0].tolist()
                 for base, icl in zip(data["logprobs_base"], data["logprobs_icl"])]
     lengths = [completion_length(actions[i]) if i >= 0 else 0 for actions, i in zip(data["actions"], data["action_index"])]

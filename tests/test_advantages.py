@@ -579,3 +579,35 @@ def test_tilted_target_is_the_ricol_target_when_the_critic_is_the_policy():
     policy = torch.log_softmax(torch.randn(5, 4), -1)
     hand = policy.exp() * (icl - base).mul(2.0).exp()
     assert torch.allclose(tilted_target(policy, A, 2.0, beta=0.7), hand / hand.sum(-1, keepdim=True), atol=1e-6)
+
+
+def test_base_anchored_target_mixes_the_trust_region_between_pi_k_and_the_base():
+    from ricol_trl.advantages import tilted_target
+
+    torch.manual_seed(1)
+    policy = torch.log_softmax(torch.randn(3, 4), -1)
+    base = torch.log_softmax(torch.randn(3, 4), -1)
+    icl = torch.log_softmax(torch.randn(3, 4), -1)
+    A, _ = ricl_advantages(base, icl)
+    # eta = 0 is the plain tilt of pi_k, whatever logp_base says
+    assert torch.allclose(tilted_target(policy, A, 1.0, logp_base=base, base_anchor=0.0), tilted_target(policy, A, 1.0))
+    # eta = 1 forgets pi_k: the base tilted by the critic's shift is the critic's in-context policy
+    assert torch.allclose(tilted_target(policy, A, 1.0, logp_base=base, base_anchor=1.0), icl.exp(), atol=1e-6)
+    # between: pi_k^(1-eta) pi_base^eta exp(alpha A / beta), normalised, by hand
+    hand = (0.75 * policy + 0.25 * base + 2.0 * A / 0.5).exp()
+    assert torch.allclose(tilted_target(policy, A, 2.0, 0.5, logp_base=base, base_anchor=0.25),
+                          hand / hand.sum(-1, keepdim=True), atol=1e-6)
+    # an action pi_k has all but forgotten gets the critic's lift back from the base's share
+    policy = torch.log(torch.tensor([[0.5, 0.5 - 3e-6, 3e-6]]))
+    base = torch.log(torch.tensor([[0.4, 0.5988, 0.0012]]))
+    lift = torch.tensor([[0.0, 0.0, math.log(340.0)]])
+    assert tilted_target(policy, lift, 1.0)[0, 2] < 0.01
+    assert tilted_target(policy, lift, 1.0, logp_base=base, base_anchor=1.0)[0, 2] > 0.2
+    # padding stays zero; bad input is refused
+    padded = torch.tensor([[math.log(0.5), math.log(0.5), -math.inf]])
+    out = tilted_target(padded, torch.zeros(1, 3), 1.0, logp_base=padded, base_anchor=0.5)
+    assert out[0, 2] == 0 and torch.allclose(out[0, :2], torch.tensor([0.5, 0.5]))
+    with pytest.raises(ValueError, match="needs logp_base"):
+        tilted_target(policy, lift, 1.0, base_anchor=0.5)
+    with pytest.raises(ValueError, match=r"base_anchor must be a number in \[0, 1\]"):
+        tilted_target(policy, lift, 1.0, logp_base=base, base_anchor=1.5)

@@ -126,6 +126,12 @@ def test_train_estimator_without_the_reflector_it_needs_before_loading(tmp_path,
         run_train(train_argv(tmp_path, "--reflector", "none"))
     with pytest.raises(ValueError, match="kl_coef > 0 needs adapters"):
         run_train(train_argv(tmp_path, "--lora_r", "0", "--kl_coef", "0.1"))
+    with pytest.raises(ValueError, match="base_anchor=0.5 needs the reference critic"):
+        run_train(train_argv(tmp_path, "--lora_r", "0", "--base_anchor", "0.5"))
+    with pytest.raises(ValueError, match="base_anchor=0.5 anchors RICOL's target"):
+        run_train(train_argv(tmp_path, "--icl_scorer", "policy", "--base_anchor", "0.5"))
+    with pytest.raises(ValueError, match=r"base_anchor must be a number in \[0, 1\]"):
+        run_train(train_argv(tmp_path, "--base_anchor", "2"))
     assert loads == []
 
 

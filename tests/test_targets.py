@@ -84,3 +84,17 @@ def test_bad_combinations_are_refused():
 def test_non_finite_rows_get_exact_zeros():
     out, broken = zero_nonfinite([[0.5, 0.5], [math.nan, 1.0], [1.0], [0.2, 0.8]], [False, False, True, False])
     assert out == [[0.5, 0.5], [0.0, 0.0], [0.0], [0.2, 0.8]] and broken == 2
+
+
+def test_base_anchor_reads_the_reference_critics_base_scores_and_refuses_the_policy_critic():
+    base, policy = normalised([-1.0, -0.5, -2.0]), normalised([-0.3, -3.0, -1.0])
+    data = datasets.Dataset.from_dict({"logprobs_base": [base], "logprobs_policy": [policy],
+                                       "advantages": [[0.5, -0.2, 0.0]]})
+    got = weights(data, estimator="ricl", loss_type="target", alpha=1.0, base_anchor=0.5)
+    expected = tilted_target(torch.tensor([policy]), torch.tensor([[0.5, -0.2, 0.0]]), 1.0,
+                             logp_base=torch.tensor([base]), base_anchor=0.5)
+    assert torch.allclose(torch.tensor(got), expected, atol=1e-6)
+    assert not torch.allclose(torch.tensor(got), torch.tensor(weights(data, estimator="ricl", loss_type="target", alpha=1.0)))
+    policy_critic = datasets.Dataset.from_dict({"logprobs_base": [base], "logprobs_icl": [[policy]]})
+    with pytest.raises(ValueError, match="icl_scorer='reference'"):
+        weights(policy_critic, estimator="ricl", loss_type="target", base_anchor=0.5)

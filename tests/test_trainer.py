@@ -942,6 +942,17 @@ def test_reference_critic_tilts_the_policy_by_the_base_models_in_context_shift(t
         config(tmp_path, icl_scorer="reference", loss_type="token_awr")
 
 
+def test_base_anchor_one_trains_toward_the_critics_in_context_policy_at_every_iteration(tmp_path):
+    # base_anchor=1, alpha=beta=1: pi* is the base model's policy with the feedback in its prompt,
+    # at iteration 1 too, where pi_1 differs from the base
+    trainer = trainer_for(tmp_path, icl_scorer="reference", num_iterations=2, base_anchor=1.0, updates_per_iteration=None)
+    trainer.train()
+    rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0001/rows"))
+    icl = torch.tensor(rows["logprobs_icl"])[:, 0, :]
+    assert not torch.allclose(torch.tensor(rows["logprobs_base"]), torch.tensor(rows["logprobs_policy"]), atol=1e-3)
+    assert torch.allclose(torch.tensor(rows["train_weights"]), torch.log_softmax(icl, -1).exp(), atol=1e-5)
+
+
 def test_the_default_critic_is_the_base_model_for_the_target_loss_on_adapters(tmp_path):
     # icl_scorer="auto": the frozen base model where it can be one, the paper's pi_k elsewhere
     assert RICOLConfig(output_dir=str(tmp_path)).icl_scorer == "auto"

@@ -142,11 +142,14 @@ def resolve_icl_scorer(args, model: Any) -> str:
 
 def check_adapters(args, adapters: bool) -> None:
     """Refuse the options whose second model is the policy with its adapter disabled (the
-    reference critic, the KL term) when there are no adapters."""
+    reference critic, the KL term, the base-anchored target) when there are no adapters."""
     if args.icl_scorer == "reference" and not adapters:
         raise ValueError("icl_scorer='reference' needs adapters (peft_config): the critic is the model with its adapter disabled")
     if args.kl_coef > 0 and not adapters:
         raise ValueError("kl_coef > 0 needs adapters (peft_config): the reference is the model with its adapter disabled")
+    if args.base_anchor > 0 and not adapters:
+        raise ValueError(f"base_anchor={args.base_anchor} needs the reference critic, the model with its adapter disabled: "
+                         "train adapters (peft_config) or set base_anchor=0")
 
 
 def make_scorers(model: Any, tokenizer: Any, args, memo: ScoreMemo | None, icl_scorer: str) -> Scorers:

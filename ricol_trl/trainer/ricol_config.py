@@ -83,6 +83,14 @@ class RICOLConfig(TrainingArguments):
             pi exp(alpha A / beta): 0 keeps pi, 1 copies pi', the paper's trust region is
             [0, 1]; above 1 the target moves further than pi' along the same advantage (a sharper
             target when the in-context shift is small).
+        base_anchor (`float`, defaults to `0.0`): the share eta in [0, 1] of the target's trust region
+            measured from the base model rather than from pi_k, with the reference critic:
+            pi* ∝ pi_k^(1-eta) pi_base^eta exp(alpha A / beta), the maximiser of E[alpha A] -
+            beta [(1-eta) KL(pi || pi_k) + eta KL(pi || pi_base)]. 0 is the paper's trust region
+            around pi_k: an action earlier updates pushed far below the base (because no state
+            named it yet) then stays out of reach of a later critic's lift, however large; 1
+            tilts the base alone, so the target no longer compounds across iterations. Needs
+            ``icl_scorer="reference"`` (or ``"auto"`` resolving to it) and ``loss_type="target"``.
         icl_scorer (`str`, defaults to `"auto"`): which model measures the in-context shift.
             ``"policy"`` (the paper's RICL): pi and pi' are the current policy pi_k without and
             with feedback, and pi* ∝ pi_k^(1-alpha) pi'_k^alpha. ``"reference"``: the
@@ -285,6 +293,7 @@ class RICOLConfig(TrainingArguments):
     advantage_estimator: str = field(default="ricl", metadata={"help": f"One of {ADVANTAGE_ESTIMATORS}."})
     beta: float = field(default=1.0, metadata={"help": "KL temperature beta (> 0)."})
     alpha: float = field(default=1.0, metadata={"help": "Step alpha >= 0 of pi* (trust region [0, 1]; > 1 extrapolates)."})
+    base_anchor: float = field(default=0.0, metadata={"help": "Share eta in [0, 1] of pi*'s trust region measured from the base model (reference critic): pi* ∝ pi_k^(1-eta) pi_base^eta exp(alpha A / beta)."})
     icl_scorer: str = field(default="auto", metadata={"help": "'policy' (pi_k with feedback, the paper's), 'reference' (the base model as in-context critic) or 'auto' (reference for the target loss on adapters)."})
     num_feedback_samples: int = field(default=1, metadata={"help": "Reflector samples per state."})
     max_feedback_chars: int = field(default=300, metadata={"help": "Longest feedback inserted into a prompt."})
@@ -403,6 +412,8 @@ class RICOLConfig(TrainingArguments):
               f"min_free_disk_mb must be >= 0, got {self.min_free_disk_mb!r}")
         check(_number(self.beta) and self.beta > 0, f"beta must be > 0, got {self.beta!r}")
         check(_number(self.alpha) and self.alpha >= 0, f"alpha must be >= 0, got {self.alpha!r}")
+        check(_number(self.base_anchor) and 0 <= self.base_anchor <= 1,
+              f"base_anchor must be a number in [0, 1], got {self.base_anchor!r}")
         check(_number(self.rollout_temperature) and self.rollout_temperature > 0,
               f"rollout_temperature must be > 0, got {self.rollout_temperature!r}")
         check(_number(self.awr_clip) and self.awr_clip > 0, f"awr_clip must be > 0, got {self.awr_clip!r}")
@@ -460,6 +471,10 @@ class RICOLConfig(TrainingArguments):
                 f"episodes_per_iteration={self.episodes_per_iteration} must be a multiple of it")
         if self.icl_scorer == "reference" and self.loss_type != "target":
             errors.append("icl_scorer='reference' tilts pi_k over the action set: use loss_type='target'")
+        if _number(self.base_anchor) and self.base_anchor > 0 and (
+                self.loss_type != "target" or self.icl_scorer == "policy" or self.advantage_estimator != "ricl"):
+            errors.append(f"base_anchor={self.base_anchor} anchors RICOL's target to the frozen critic's base model: it needs "
+                          "advantage_estimator='ricl', loss_type='target' and icl_scorer='reference' (or 'auto'); set base_anchor=0")
         if self.loss_type == "self_distill":
             if self.advantage_estimator != "ricl":
                 errors.append(f"loss_type='self_distill' distils the feedback-conditioned teacher pi' that "
