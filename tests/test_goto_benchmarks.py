@@ -295,3 +295,11 @@ def test_target_label_mass_reads_what_pi_star_puts_on_the_named_action():
     assert mass["by_label"]["go forward"] == {"n": 1, "policy_mass": 0.1, "target_mass": 0.7, "target_argmax_is_label": 1.0}
     assert mass["by_label"]["turn left"]["target_argmax_is_label"] == 0.0
     assert mass["target_mass_on_label"] == 0.5 and mass["target_argmax_is_label"] == 0.5
+    # with the reference critic's scores: its probability of the named action without and with the feedback
+    critic_rows = rows.add_column("logprobs_base", [[math.log(0.5), math.log(0.3), math.log(0.2)]] * 3).add_column(
+        "logprobs_icl", [[[math.log(0.1), math.log(0.1), math.log(0.8)]]] * 3).add_column(
+        "action_played", ["turn left", "go forward", "turn left"])
+    named = bench.iteration_mass(critic_rows)["by_label"]["go forward"]
+    assert (named["base_mass"], named["critic_mass_with_feedback"]) == (0.2, 0.8)
+    assert bench.iteration_mass(critic_rows)["actions_taken"] == {"turn left": 2, "go forward": 1}
+    assert "base_mass" not in mass["by_label"]["go forward"] and mass["actions_taken"] is None

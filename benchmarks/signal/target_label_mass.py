@@ -6,7 +6,10 @@ the policy gave it when it acted) and pi*'s (``train_weights``, the target the u
 toward), and whether the named action is pi*'s argmax; per iteration and per named action.
 Plain distillation of the labels (``advantage_estimator="labels"``) puts all of pi* on the named
 action by construction; RICOL's pi* = pi_k exp(alpha A / beta) puts there what the in-context
-critic's shift adds to pi_k. Nothing is run: it reads the rows ``fresh_block.py`` training saved.
+critic's shift adds to pi_k. Where the rows hold the frozen critic's scores (``logprobs_base``,
+``logprobs_icl``: ``icl_scorer="reference"``) it also gives the critic's probability of the named
+action without and with the feedback, so a critic that lifts an action pi_k has all but ruled
+out shows as a large lift and a small pi*; and the actions the policy took. Nothing is run: it reads the rows ``fresh_block.py`` training saved.
 
     python benchmarks/signal/target_label_mass.py --runs outputs/fresh_block_trajectory/bf16 --seeds 0,1,2,3,4 \\
         --output docs/benchmarks/goto_trajectory_target_label_mass.json
@@ -18,7 +21,7 @@ import argparse
 import json
 import math
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import datasets
@@ -28,9 +31,11 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def iteration_mass(rows: datasets.Dataset) -> dict:
     """The mass summary of one iteration's rows (see the module docstring)."""
-    by_label = defaultdict(lambda: {"n": 0, "policy": 0.0, "target": 0.0, "argmax": 0})
+    by_label = defaultdict(lambda: {"n": 0, "policy": 0.0, "target": 0.0, "argmax": 0, "base": 0.0, "critic": 0.0})
+    critic = "logprobs_icl" in rows.column_names and "logprobs_base" in rows.column_names
+    columns = ["actions", "feedback_action", "train_weights", "logprobs_policy"] + (["logprobs_base", "logprobs_icl"] if critic else [])
     unlabelled = 0
-    for row in rows.select_columns(["actions", "feedback_action", "train_weights", "logprobs_policy"]):
+    for row in rows.select_columns(columns):
         label = row["feedback_action"][0] if row["feedback_action"] else ""
         if not label:
             unlabelled += 1
@@ -42,18 +47,29 @@ def iteration_mass(rows: datasets.Dataset) -> dict:
         entry["policy"] += math.exp(row["logprobs_policy"][k])
         entry["target"] += weights[k]
         entry["argmax"] += int(max(range(len(weights)), key=weights.__getitem__) == k)
+        if critic:   # the frozen critic without and with the feedback (its first sample)
+            entry["base"] += math.exp(row["logprobs_base"][k])
+            entry["critic"] += math.exp(row["logprobs_icl"][0][k])
     labelled = sum(e["n"] for e in by_label.values())
 
     def mean(key: str, entries) -> float:
         entries = list(entries)
-        return round(sum(e[key] for e in entries) / max(sum(e["n"] for e in entries), 1), 3)
+        return round(sum(e[key] for e in entries) / max(sum(e["n"] for e in entries), 1), 3 if key != "policy" else 6)
 
+    def summary(entries) -> dict:
+        entries = list(entries)
+        out = {"policy_mass": mean("policy", entries), "target_mass": mean("target", entries),
+               "target_argmax_is_label": mean("argmax", entries)}
+        if critic:
+            out.update(base_mass=mean("base", entries), critic_mass_with_feedback=mean("critic", entries))
+        return out
+
+    total = summary(by_label.values())
     return {"rows": len(rows), "labelled": labelled, "unlabelled": unlabelled,
-            "policy_mass_on_label": mean("policy", by_label.values()),
-            "target_mass_on_label": mean("target", by_label.values()),
-            "target_argmax_is_label": mean("argmax", by_label.values()),
-            "by_label": {label: {"n": e["n"], "policy_mass": mean("policy", [e]), "target_mass": mean("target", [e]),
-                                 "target_argmax_is_label": mean("argmax", [e])} for label, e in sorted(by_label.items())}}
+            "actions_taken": dict(Counter(rows["action_played"])) if "action_played" in rows.column_names else None,
+            "policy_mass_on_label": total["policy_mass"], "target_mass_on_label": total["target_mass"],
+            "target_argmax_is_label": total["target_argmax_is_label"],
+            "by_label": {label: {"n": e["n"], **summary([e])} for label, e in sorted(by_label.items())}}
 
 
 def main() -> int:
@@ -70,7 +86,9 @@ def main() -> int:
             raise SystemExit(f"target_label_mass: no saved iterations under {Path(args.runs) / f'seed{seed}'}")
         report["seeds"][seed] = [iteration_mass(datasets.load_from_disk(str(f / "rows"))) for f in folders]
         for i, it in enumerate(report["seeds"][seed]):
-            labels = ", ".join(f"{a}: pi_k {v['policy_mass']:.2f} -> pi* {v['target_mass']:.2f} (argmax {v['target_argmax_is_label']:.0%})"
+            labels = ", ".join(f"{a} x{v['n']}: pi_k {v['policy_mass']:.2g} -> pi* {v['target_mass']:.2f} (argmax "
+                               f"{v['target_argmax_is_label']:.0%}" + (f"; critic {v['base_mass']:.2g} -> {v['critic_mass_with_feedback']:.2f} with it"
+                                                                      if "base_mass" in v else "") + ")"
                                for a, v in it["by_label"].items())
             print(f"seed {seed} iteration {i}: {it['labelled']} labelled rows; {labels}")
     if args.output:
