@@ -154,6 +154,39 @@ def test_unseen_search_says_turn_left_where_the_steps_own_view_shows_no_target()
     assert BabyAITrajectoryReflector(unseen="search").fingerprint() != BabyAITrajectoryReflector().fingerprint()
 
 
+# "open the door" with a locked red door and its key. key_first: the key 2 cells north of the
+# agent (facing north), the door 4 cells east, in view once the agent turns right. door_first: the
+# agent faces the door 4 cells east, the key 2 cells behind it, in view once it turns right
+# (facing south, the key 2 steps right).
+KEY_NORTH = "a red key 2 steps forward\na wall 3 steps left"
+DOOR_EAST = "a locked red door 4 steps forward\na red key 2 steps left"
+DOOR_AHEAD = "a locked red door 4 steps forward"
+KEY_RIGHT = "a red key 2 steps right"
+
+
+def test_unseen_search_looks_for_the_key_of_a_locked_door_first():
+    search = make_reflector("trajectory", "babyai/open", unseen="search")
+    key_first = _episode("open the door", [(KEY_NORTH, "turn right")], DOOR_EAST)
+    door_first = _episode("open the door", [(DOOR_AHEAD, "turn right")], KEY_RIGHT)
+    # the key in view, not the door (which the next view shows locked): the search plans from the
+    # map -- forward to the key first -- instead of turning to look for the door
+    (step,) = search.reflect([key_first])[0]
+    assert step.optimal_actions == ["go forward"] and step.recommended_action == "go forward"
+    assert [step] == BabyAITrajectoryReflector().reflect([key_first])[0]
+    # the locked door in view, not its key: the key is what to look for, so "turn left" ...
+    (step,) = search.reflect([door_first])[0]
+    assert step.recommended_action == "turn left" and step.optimal_actions == ["turn left"]
+    assert "out of this step's view" in json.loads(step.raw)["reason"]
+    # ... where hindsight turns toward where the key was seen (either way: the one taken)
+    (later,) = BabyAITrajectoryReflector().reflect([door_first])[0]
+    assert later.optimal_actions == ["turn left", "turn right"] and later.recommended_action == "turn right"
+    # with the key in hand the door is the object that counts: in view, so the search plans
+    carrying = [dict(row, observation="You carry a red key\n" + row["observation"],
+                     next_observation="You carry a red key\n" + row["next_observation"]) for row in door_first]
+    (step,) = search.reflect([carrying])[0]
+    assert step.optimal_actions == ["go forward"] and json.loads(step.raw)["distance"] == 4   # 3 moves, toggle
+
+
 def test_a_blocked_forward_does_not_advance_the_pose():
     # facing a wall 1 step ahead, "go forward" bumps; then a right turn shows the ball 2 steps right
     blocked = "a wall 1 step forward\na wall 3 steps left"

@@ -517,9 +517,14 @@ class _Search:
 # ---------------------------------------------------------------------------------------------
 
 
-def _subgoal_in_view(stage: Stage, view: BabyAIView) -> bool:
-    """Whether ``view`` shows the object the stage is about: the one to put it next to once the
-    object to put is carried, else the stage's own object."""
+def _subgoal_in_view(stage: Stage, view: BabyAIView, key_colors: Iterable[str] = ()) -> bool:
+    """Whether ``view`` shows the object the stage needs next: for a door to open that the map shows
+    locked (``key_colors``: the colours of such doors), its key until that key is carried; the object
+    to put something next to once that something is carried; else the stage's own object."""
+    keys = {color for color in key_colors}
+    if stage.role == "open" and keys and not (view.carrying is not None and view.carrying[1] == "key"
+                                               and view.carrying[0] in keys):
+        return any(thing.kind == "key" and thing.color in keys for _, _, thing in view.objects)
     wanted = stage.fixed if stage.fixed is not None and stage.desc.matches(view.carrying) else stage.desc
     return any(wanted.matches(thing) for _, _, thing in view.objects)
 
@@ -557,7 +562,8 @@ class BabyAITrajectoryReflector(Reflector):
     Args:
         max_states: search budget per step (past it the step gets no feedback).
         unseen: what to say at a step whose own observation shows no object of the current
-            subgoal. ``"hindsight"`` (default): the search's label toward where later steps saw
+            subgoal (for a door to open that the map shows locked: no key of it, until that key
+            is carried -- the object the expert's ``"search"`` rule looks for too). ``"hindsight"`` (default): the search's label toward where later steps saw
             it (what the observation of that step alone does not tell). ``"search"``:
             :data:`~ricol_trl.reflectors.babyai.SEARCH_ACTION` (``"turn left"``), the same for
             every such view -- a label the observation determines, as the privileged expert's
@@ -573,8 +579,9 @@ class BabyAITrajectoryReflector(Reflector):
     """
 
     name = "babyai-trajectory"
-    #: Bumped whenever the analysis or the wording changes (part of the cache key).
-    version = 1
+    #: Bumped whenever the analysis or the wording changes (part of the cache key). 2: the
+    #: ``"search"`` rule looks for the key of a locked door to open before the door.
+    version = 2
 
     UNSEEN = ("hindsight", "search")
 
@@ -639,7 +646,7 @@ class BabyAITrajectoryReflector(Reflector):
         subgoal = f"{verb} {stage.desc.noun()}" + (f" next to {stage.fixed.noun()}" if stage.fixed else "")
         if stage.role == "goto" and stage.desc.matches(view.front()):
             return Reflection(feedback=None, raw=json.dumps({"reason": "the target is already in front", "subgoal": subgoal}))
-        if self.unseen == "search" and not _subgoal_in_view(stage, view):
+        if self.unseen == "search" and not _subgoal_in_view(stage, view, search.key_colors):
             raw = json.dumps({"reason": "the subgoal's object is out of this step's view", "subgoal": subgoal})
             return Reflection(feedback=self.feedback_for(rows[t], SEARCH_ACTION), raw=raw,
                               recommended_action=SEARCH_ACTION, optimal_actions=[SEARCH_ACTION])
