@@ -1046,3 +1046,24 @@ def test_eval_loop_escape_plays_the_evaluations_with_loop_escape_and_training_as
     assert evaluation.greedy and evaluation.loop_escape and evaluation.stop_on_repeat
     assert metrics["eval_episodes"] == 2
     assert not config(tmp_path).eval_loop_escape   # off by default
+
+
+def test_releasing_freed_memory_changes_nothing_but_the_heap(tmp_path):
+    runs = {}
+    for mode in ("off", "steps"):
+        trainer = trainer_for(tmp_path / mode, num_iterations=2, updates_per_iteration=None, bf16=False,
+                              release_memory=mode)
+        trainer.train()
+        runs[mode] = trainer
+    off, steps = runs["off"], runs["steps"]
+    assert off.memory_releases == 0
+    # once after each iteration's collection, once per optimizer step, once per evaluation (the last iteration's)
+    optimizer_steps = steps.state.global_step
+    assert steps.memory_releases == 2 + optimizer_steps + len(steps.evaluations) and optimizer_steps >= 2
+    # the same rows and the same adapter: trimming returns free pages only
+    for iteration in (0, 1):
+        rows = [datasets.load_from_disk(str(t._iteration_path(iteration) / "rows")) for t in (off, steps)]
+        assert rows[0]["action"] == rows[1]["action"] and rows[0]["advantage"] == rows[1]["advantage"]
+    assert same_adapters(off, steps)
+    with pytest.raises(ValueError, match="release_memory must be one of"):
+        config(tmp_path, release_memory="always")

@@ -38,7 +38,7 @@ from ..iteration import Iteration, build_iteration
 from ..reflectors import ReflectionCache
 from ..rollout import Rollout, ScoringPolicy, run_rollouts
 from ..trajectories import FEATURES
-from . import diagnostics, inputs, reporting, schedule, storage, update
+from . import diagnostics, heap, inputs, reporting, schedule, storage, update
 from .ricol_config import RICOLConfig
 from .storage import last_complete_checkpoint
 
@@ -83,6 +83,26 @@ class _IterationSchedule(TrainerCallback):
                 control.should_evaluate = True
             if last:
                 control.should_training_stop = True
+        return control
+
+
+class _ReleaseFreedMemory(TrainerCallback):
+    """``RICOLConfig.release_memory``: hand the heap's freed pages back after every optimizer step
+    (``"steps"``), at the end of each iteration's update and after each evaluation (``"phases"``
+    too). The iteration's collection phases release in :meth:`RICOLTrainer._start_iteration`."""
+
+    def __init__(self, trainer: "RICOLTrainer"):
+        self.trainer = trainer
+
+    def on_step_end(self, args, state, control, **kwargs):
+        mode = self.trainer.args.release_memory
+        if mode == "steps" or (mode == "phases" and state.global_step >= self.trainer._iteration_end):
+            self.trainer._release_memory()
+        return control
+
+    def on_evaluate(self, args, state, control, **kwargs):
+        if self.trainer.args.release_memory != "off":
+            self.trainer._release_memory()
         return control
 
 
@@ -254,6 +274,8 @@ class RICOLTrainer(Trainer):
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
         self.add_callback(_NonFiniteGradientGuard(self))
         self.add_callback(_IterationSchedule(self))
+        self.add_callback(_ReleaseFreedMemory(self))
+        self.memory_releases = 0   # calls of heap.release_freed_memory (RICOLConfig.release_memory)
         self._checkpoint_seal = _CheckpointSeal(self)   # after DefaultFlowCallback, which decides the saves
         self.add_callback(self._checkpoint_seal)
         self._pushing = False   # inside push_to_hub (its save_model() would push again)
@@ -353,6 +375,8 @@ class RICOLTrainer(Trainer):
             built = self._build_iteration(iteration)
             data, times, counts, self._teacher = built.rows, built.times, built.counts, built.teacher
             times.update(diagnostics.memo_metrics(self.score_memo, memo_before))
+            if self.args.release_memory != "off":   # what the rollout and the scoring freed, before the update
+                self._release_memory()
         self._buffer = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(self._buffer, data, self.args.loss_type)
         if record is None:
@@ -390,6 +414,10 @@ class RICOLTrainer(Trainer):
         self._iteration_started = None
         # what is known only after the update reaches the trackers too (the rest was logged at its start)
         self.log(after)
+
+    def _release_memory(self) -> None:
+        heap.release_freed_memory()
+        self.memory_releases += 1
 
     # ---------------------------------------------------------------- diagnostics (values from diagnostics.py)
     def _reduce(self, value: torch.Tensor, reduction: str = "sum") -> torch.Tensor:

@@ -1,0 +1,32 @@
+"""Tests of ricol_trl.trainer.heap: freed heap pages handed back to the operating system."""
+
+from __future__ import annotations
+
+import platform
+
+import pytest
+import torch
+
+from ricol_trl.trainer import heap
+
+
+def resident_mib() -> float:
+    with open("/proc/self/status") as handle:
+        return next(int(line.split()[1]) for line in handle if line.startswith("VmRSS:")) / 1024
+
+
+@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's malloc_trim")
+def test_freed_heap_blocks_leave_the_resident_set_only_when_released():
+    assert heap.can_release()
+    # 300 MB in blocks of 96 KiB: under glibc's mmap threshold, so they live in the heap; the last
+    # block stays allocated, so free() alone cannot shrink the heap from its top
+    blocks = [torch.ones(24 * 1024, dtype=torch.float32) for _ in range(3200)]
+    keep = blocks[-1]
+    filled = resident_mib()
+    del blocks
+    freed = resident_mib()
+    assert filled - freed < 100   # glibc keeps what was freed
+    heap.release_freed_memory()
+    released = resident_mib()
+    assert freed - released > 200, (filled, freed, released)
+    assert keep.sum().item() == 24 * 1024   # what is live is untouched
