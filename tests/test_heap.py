@@ -30,3 +30,18 @@ def test_freed_heap_blocks_leave_the_resident_set_only_when_released():
     released = resident_mib()
     assert freed - released > 200, (filled, freed, released)
     assert keep.sum().item() == 24 * 1024   # what is live is untouched
+
+
+def test_the_memory_profile_charges_every_phase_of_a_tiny_run(tmp_path):
+    from benchmark_loader import load_benchmark
+
+    profile = load_benchmark("cost/memory_profile")
+    result = profile.main(["--output_dir", str(tmp_path / "run"), "--output", str(tmp_path / "memory.json"), "--",
+                           "--model", "tiny", "--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2",
+                           "--max_episode_steps", "4", "--eval_episodes", "2", "--agreement_states", "2",
+                           "--per_device_train_batch_size", "2", "--disable_tqdm", "true", "--use_cpu", "true",
+                           "--release_memory", "steps"])
+    assert {"load", "rollout", "reflect", "scoring", "update", "evaluation", "agreement"} <= set(result["phases"])
+    assert all(phase["peak_mib"] >= phase["rss_at_start_mib"] > 0 for phase in result["phases"].values())
+    assert result["peak_rss_mib"] >= max(phase["peak_mib"] for phase in result["phases"].values())
+    assert (tmp_path / "memory.json").is_file()

@@ -105,10 +105,11 @@ def main(argv=None) -> dict:
     memory = PhaseMemory(args.interval)
     # what the training loop does outside training_step (optimizer steps, logging) is "optimizer"
     wrapped = {"_rollout": "rollout", "training_step": "update", "evaluate": "evaluation",
-               "expert_agreement": "agreement", "_fit_after": "fit", "_save_checkpoint": "checkpoint", "_seal_checkpoint": "checkpoint",
+               "expert_agreement": "agreement", "_fit_after": "fit", "_save_checkpoint": "checkpoint",
                "save_model": "save", "create_model_card": "save", "plot_learning_curve": "plot", "train": "optimizer"}
     for attribute, name in wrapped.items():
         memory.wrap(trainer_class, attribute, name)
+    memory.wrap(ricol_trainer._CheckpointSeal, "seal", "checkpoint")
     for function, name in {"reflect_dataset": "reflect", "score_with_feedback": "scoring"}.items():
         memory.wrap(iteration, function, name)   # imported by name into the iteration's module
     started = time.perf_counter()
