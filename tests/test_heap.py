@@ -40,7 +40,7 @@ def test_the_memory_profile_charges_every_phase_of_a_tiny_run(tmp_path):
                            "--model", "tiny", "--num_iterations", "1", "--episodes_per_iteration", "2", "--num_envs", "2",
                            "--max_episode_steps", "4", "--eval_episodes", "2", "--agreement_states", "2",
                            "--per_device_train_batch_size", "2", "--disable_tqdm", "true", "--use_cpu", "true",
-                           "--release_memory", "steps"])
+                           "--release_memory", "true"])
     assert {"load", "rollout", "reflect", "scoring", "update", "evaluation", "agreement"} <= set(result["phases"])
     assert all(phase["peak_mib"] >= phase["rss_at_start_mib"] > 0 for phase in result["phases"].values())
     assert result["peak_rss_mib"] >= max(phase["peak_mib"] for phase in result["phases"].values())

@@ -1050,12 +1050,12 @@ def test_eval_loop_escape_plays_the_evaluations_with_loop_escape_and_training_as
 
 def test_releasing_freed_memory_changes_nothing_but_the_heap(tmp_path):
     runs = {}
-    for mode in ("off", "steps"):
-        trainer = trainer_for(tmp_path / mode, num_iterations=2, updates_per_iteration=None, bf16=False,
-                              release_memory=mode)
+    for release in (False, True):
+        trainer = trainer_for(tmp_path / str(release), num_iterations=2, updates_per_iteration=None, bf16=False,
+                              release_memory=release)
         trainer.train()
-        runs[mode] = trainer
-    off, steps = runs["off"], runs["steps"]
+        runs[release] = trainer
+    off, steps = runs[False], runs[True]
     assert off.memory_releases == 0
     # once after each iteration's collection, once per optimizer step, once per evaluation (the last iteration's)
     optimizer_steps = steps.state.global_step
@@ -1065,5 +1065,5 @@ def test_releasing_freed_memory_changes_nothing_but_the_heap(tmp_path):
         rows = [datasets.load_from_disk(str(t._iteration_path(iteration) / "rows")) for t in (off, steps)]
         assert rows[0]["action"] == rows[1]["action"] and rows[0]["advantage"] == rows[1]["advantage"]
     assert same_adapters(off, steps)
-    with pytest.raises(ValueError, match="release_memory must be one of"):
+    with pytest.raises(ValueError, match="release_memory must be True or False"):
         config(tmp_path, release_memory="always")

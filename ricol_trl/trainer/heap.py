@@ -7,8 +7,9 @@ process grows to the sum of what several phases left fragmented, not to the larg
 the pages stay mapped and are faulted in again, zeroed, when a later allocation touches them.
 
 :func:`release_freed_memory` is that call where the C library has it (glibc on Linux) and a no-op
-elsewhere; :class:`~ricol_trl.trainer.RICOLTrainer` calls it after each phase, or also after every
-optimizer step, as ``RICOLConfig.release_memory`` says (docs/trainer.md has the measurement).
+elsewhere; :class:`~ricol_trl.trainer.RICOLTrainer` calls it after each iteration's collection,
+every optimizer step and each evaluation when ``RICOLConfig.release_memory`` is set
+(docs/trainer.md, "Memory", has the measurement).
 """
 
 from __future__ import annotations
@@ -17,12 +18,7 @@ import ctypes
 import ctypes.util
 import functools
 
-__all__ = ["RELEASE_MODES", "release_freed_memory", "can_release"]
-
-#: ``RICOLConfig.release_memory``: ``"off"``; ``"phases"`` (after the rollout, reflection and
-#: scoring of an iteration, after its update, after an evaluation); ``"steps"`` (also after every
-#: optimizer step).
-RELEASE_MODES = ("off", "phases", "steps")
+__all__ = ["release_freed_memory", "can_release"]
 
 
 @functools.lru_cache(maxsize=1)

@@ -17,7 +17,6 @@ from ..prompts import DEFAULT_HISTORY_WINDOW, FEEDBACK_POSITIONS, check_history_
 from ..ricl import GIGPO_ANCHORS
 from ..advantages import ESTIMATORS
 from ..reflectors.workers import WORKERS
-from .heap import RELEASE_MODES
 
 __all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
 
@@ -161,11 +160,12 @@ class RICOLConfig(TrainingArguments):
             where it runs in bf16 (``bf16=True``): measured on the README main job, folding
             took the fp32 peak resident set from 4.3 to 3.6 GB at the same speed, and in bf16
             raised it (3.6 to 4.0 GB) for 3-5 % more update time (docs/scoring.md, "Folded rows").
-        release_memory (`str`, defaults to `"off"`): give the C heap's freed pages back to the
-            operating system (glibc's ``malloc_trim``; :mod:`ricol_trl.trainer.heap`) --
-            ``"phases"``: after each iteration's rollout, reflection and scoring, after its update
-            and after each evaluation; ``"steps"``: also after every optimizer step; ``"off"``: never.
-            The same results; less resident memory for some page faults (docs/trainer.md, "Memory").
+        release_memory (`bool`, defaults to `False`): give the C heap's freed pages back to the
+            operating system (glibc's ``malloc_trim``, :mod:`ricol_trl.trainer.heap`) after each
+            iteration's rollout, reflection and scoring, after every optimizer step and after each
+            evaluation: the same results, a smaller resident set outside the update, some page
+            faults more. With ``update_chunk_size=2`` it took the README main job's peak from 3.6
+            to 2.6 GB (docs/trainer.md, "Memory").
 
     Parameters of the self-distillation loss (``loss_type="self_distill"``; TRL's ``SDPOConfig``
     names and defaults; the teacher is pi_k with the step's feedback, scored once per iteration):
@@ -317,7 +317,7 @@ class RICOLConfig(TrainingArguments):
     kl_coef: float = field(default=0.0, metadata={"help": "Coefficient of KL to the adapter-disabled reference."})
     update_chunk_size: int = field(default=0, metadata={"help": "States per forward/backward within a target-loss micro-batch (0: one pass)."})
     update_fold_tokens: int | None = field(default=None, metadata={"help": "Fold a micro-batch's states into rows of at most this many tokens (0: a row per state; None: 1024 for an fp32 update, 0 for bf16)."})
-    release_memory: str = field(default="off", metadata={"help": f"Give freed heap pages back to the OS: one of {RELEASE_MODES}."})
+    release_memory: bool = field(default=False, metadata={"help": "Give the heap's freed pages back to the OS after each phase and optimizer step (glibc)."})
     distillation_mode: str = field(default="sampled_token", metadata={"help": f"self_distill: one of {DISTILLATION_MODES}."})
     distillation_alpha: float = field(default=1.0, metadata={"help": "self_distill: 0 forward KL, 1 reverse KL, between: interpolated."})
     distillation_topk: int | None = field(default=None, metadata={"help": "self_distill: k of distillation_mode='topk_logits'."})
@@ -429,8 +429,7 @@ class RICOLConfig(TrainingArguments):
               f"update_chunk_size must be an integer >= 0 (0: the micro-batch in one pass), got {self.update_chunk_size!r}")
         check(self.update_fold_tokens is None or (isinstance(self.update_fold_tokens, int) and self.update_fold_tokens >= 0),
               f"update_fold_tokens must be None or an integer >= 0 (0: a row per state), got {self.update_fold_tokens!r}")
-        check(self.release_memory in RELEASE_MODES,
-              f"release_memory must be one of {RELEASE_MODES}, got {self.release_memory!r}")
+        check(isinstance(self.release_memory, bool), f"release_memory must be True or False, got {self.release_memory!r}")
         check(self.loss_type in LOSS_TYPES, f"loss_type must be one of {LOSS_TYPES}, got {self.loss_type!r}")
         check(self.advantage_estimator in ADVANTAGE_ESTIMATORS,
               f"advantage_estimator must be one of {ADVANTAGE_ESTIMATORS}, got {self.advantage_estimator!r}")

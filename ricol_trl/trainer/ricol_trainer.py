@@ -88,20 +88,18 @@ class _IterationSchedule(TrainerCallback):
 
 class _ReleaseFreedMemory(TrainerCallback):
     """``RICOLConfig.release_memory``: hand the heap's freed pages back after every optimizer step
-    (``"steps"``), at the end of each iteration's update and after each evaluation (``"phases"``
-    too). The iteration's collection phases release in :meth:`RICOLTrainer._start_iteration`."""
+    and each evaluation (the iteration's collection releases in :meth:`RICOLTrainer._start_iteration`)."""
 
     def __init__(self, trainer: "RICOLTrainer"):
         self.trainer = trainer
 
     def on_step_end(self, args, state, control, **kwargs):
-        mode = self.trainer.args.release_memory
-        if mode == "steps" or (mode == "phases" and state.global_step >= self.trainer._iteration_end):
+        if self.trainer.args.release_memory:
             self.trainer._release_memory()
         return control
 
     def on_evaluate(self, args, state, control, **kwargs):
-        if self.trainer.args.release_memory != "off":
+        if self.trainer.args.release_memory:
             self.trainer._release_memory()
         return control
 
@@ -375,7 +373,7 @@ class RICOLTrainer(Trainer):
             built = self._build_iteration(iteration)
             data, times, counts, self._teacher = built.rows, built.times, built.counts, built.teacher
             times.update(diagnostics.memo_metrics(self.score_memo, memo_before))
-            if self.args.release_memory != "off":   # what the rollout and the scoring freed, before the update
+            if self.args.release_memory:   # what the rollout and the scoring freed, before the update
                 self._release_memory()
         self._buffer = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(self._buffer, data, self.args.loss_type)
