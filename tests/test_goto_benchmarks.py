@@ -151,6 +151,20 @@ def test_folded_rows_benchmark_times_both_layouts_and_measures_memory_apart(tmp_
 
 
 @pytest.mark.slow
+def test_chunked_update_benchmark_times_every_layout_and_gets_one_pass_gradient(tmp_path):
+    out = tmp_path / "chunked.json"
+    result = load_benchmark("cost/chunked_update").main(["--model", "tiny", "--states", "4", "--batch-size", "4",
+                                                        "--chunks", "1,3", "--rounds", "3", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert set(result["seconds_per_state"]) == {"one_pass", "chunks_1", "chunks_3"}
+    assert all(len(v) == 3 and min(v) > 0 for v in result["seconds_per_state"].values())
+    assert set(result["ratio_to_one_pass"]) == {"chunks_1", "chunks_3"}
+    # each layout's memory in a process of its own; the chunks give one pass's gradient to float rounding
+    assert all(v > 0 for v in result["update_peak_resident_growth_gb"].values())
+    assert all(v < 1e-4 for v in result["lora_gradient_relative_difference_max"].values())
+
+
+@pytest.mark.slow
 def test_one_pass_scoring_benchmark_scores_the_same_rows_both_ways(tmp_path):
     out = tmp_path / "one_pass.json"
     result = load_benchmark("cost/one_pass_scoring").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
