@@ -1056,10 +1056,10 @@ def test_releasing_freed_memory_changes_nothing_but_the_heap(tmp_path):
         trainer.train()
         runs[release] = trainer
     off, steps = runs[False], runs[True]
-    assert off.memory_releases == 0
+    assert off.memory_release.releases == 0
     # once after each iteration's collection, once per optimizer step, once per evaluation (the last iteration's)
     optimizer_steps = steps.state.global_step
-    assert steps.memory_releases == 2 + optimizer_steps + len(steps.evaluations) and optimizer_steps >= 2
+    assert steps.memory_release.releases == 2 + optimizer_steps + len(steps.evaluations) and optimizer_steps >= 2
     # the same rows and the same adapter: trimming returns free pages only
     for iteration in (0, 1):
         rows = [datasets.load_from_disk(str(t._iteration_path(iteration) / "rows")) for t in (off, steps)]

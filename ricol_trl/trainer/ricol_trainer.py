@@ -87,20 +87,25 @@ class _IterationSchedule(TrainerCallback):
 
 
 class _ReleaseFreedMemory(TrainerCallback):
-    """``RICOLConfig.release_memory``: hand the heap's freed pages back after every optimizer step
-    and each evaluation (the iteration's collection releases in :meth:`RICOLTrainer._start_iteration`)."""
+    """``RICOLConfig.release_memory``: hand the heap's freed pages back (:mod:`.heap`) after every
+    optimizer step and each evaluation, and where the trainer calls :meth:`release` (after an
+    iteration's collection); ``releases`` counts the calls."""
 
-    def __init__(self, trainer: "RICOLTrainer"):
-        self.trainer = trainer
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.releases = 0
+
+    def release(self) -> None:
+        if self.enabled:
+            heap.release_freed_memory()
+            self.releases += 1
 
     def on_step_end(self, args, state, control, **kwargs):
-        if self.trainer.args.release_memory:
-            self.trainer._release_memory()
+        self.release()
         return control
 
     def on_evaluate(self, args, state, control, **kwargs):
-        if self.trainer.args.release_memory:
-            self.trainer._release_memory()
+        self.release()
         return control
 
 
@@ -270,12 +275,10 @@ class RICOLTrainer(Trainer):
         self._agreement_data: datasets.Dataset | None = None
         self._fit_rows: list[dict] = []   # a few trained rows, to measure KL(pi* || pi_theta) after the update
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
-        self.add_callback(_NonFiniteGradientGuard(self))
-        self.add_callback(_IterationSchedule(self))
-        self.add_callback(_ReleaseFreedMemory(self))
-        self.memory_releases = 0   # calls of heap.release_freed_memory (RICOLConfig.release_memory)
+        self.memory_release = _ReleaseFreedMemory(args.release_memory)
         self._checkpoint_seal = _CheckpointSeal(self)   # after DefaultFlowCallback, which decides the saves
-        self.add_callback(self._checkpoint_seal)
+        for callback in (_NonFiniteGradientGuard(self), _IterationSchedule(self), self.memory_release, self._checkpoint_seal):
+            self.add_callback(callback)
         self._pushing = False   # inside push_to_hub (its save_model() would push again)
 
     # ------------------------------------------------------------------ the iteration
@@ -373,8 +376,7 @@ class RICOLTrainer(Trainer):
             built = self._build_iteration(iteration)
             data, times, counts, self._teacher = built.rows, built.times, built.counts, built.teacher
             times.update(diagnostics.memo_metrics(self.score_memo, memo_before))
-            if self.args.release_memory:   # what the rollout and the scoring freed, before the update
-                self._release_memory()
+            self.memory_release.release()   # what the rollout and the scoring freed, before the update
         self._buffer = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(self._buffer, data, self.args.loss_type)
         if record is None:
@@ -412,10 +414,6 @@ class RICOLTrainer(Trainer):
         self._iteration_started = None
         # what is known only after the update reaches the trackers too (the rest was logged at its start)
         self.log(after)
-
-    def _release_memory(self) -> None:
-        heap.release_freed_memory()
-        self.memory_releases += 1
 
     # ---------------------------------------------------------------- diagnostics (values from diagnostics.py)
     def _reduce(self, value: torch.Tensor, reduction: str = "sum") -> torch.Tensor:
