@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from folded_rows import prepared  # noqa: E402  (sibling scripts, not a package)
-from memory_profile import status_kib  # noqa: E402
+from memory_profile import peak_growth_gb  # noqa: E402
 
 from ricol_trl.losses import packed_action_logprobs, target_loss, target_loss_backward  # noqa: E402
 from ricol_trl.scoring import FOLD_TOKENS  # noqa: E402
@@ -67,13 +67,12 @@ def memory_child(args) -> dict:
     """Peak resident growth (GB) of one micro-batch's update in this fresh process."""
     model, _, _, _, prompt_ids, action_ids = prepared(args)
     ids, acts = prompt_ids[: args.batch_size], action_ids[: args.batch_size]
-    with torch.no_grad():   # pages the weights in, outside the measure
-        packed_action_logprobs(model, ids, acts)
-    with open("/proc/self/clear_refs", "w") as handle:   # "5" resets VmHWM to the current RSS
-        handle.write("5")
-    before = status_kib("VmRSS")
-    update_step(model, ids, acts, args.memory_child)
-    return {"peak_growth_gb": (status_kib("VmHWM") - before) / 1e6}
+
+    def page_in():   # the weights, outside the measure
+        with torch.no_grad():
+            packed_action_logprobs(model, ids, acts)
+
+    return {"peak_growth_gb": peak_growth_gb(page_in, lambda: update_step(model, ids, acts, args.memory_child))}
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -40,7 +40,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from memory_profile import status_kib  # noqa: E402  (sibling scripts, not a package)
+from memory_profile import peak_growth_gb  # noqa: E402  (sibling scripts, not a package)
 from update_cost import collect_states, lora_model  # noqa: E402
 
 from ricol_trl.losses import packed_action_logprobs, target_loss  # noqa: E402
@@ -78,13 +78,13 @@ def memory_child(args) -> dict:
     """Peak resident growth (GB) of one micro-batch's forward + backward in this fresh process."""
     model, _, _, _, prompt_ids, action_ids = prepared(args)
     ids, acts = prompt_ids[: args.batch_size], action_ids[: args.batch_size]
-    with torch.no_grad(), precision_context(args.precision):   # pages the weights in, outside the measure
-        packed_action_logprobs(model, ids, acts)
-    with open("/proc/self/clear_refs", "w") as handle:   # "5" resets VmHWM to the current RSS
-        handle.write("5")
-    before = status_kib("VmRSS")
-    update_step(model, ids, acts, LAYOUTS[args.memory_child], args.precision)
-    return {"peak_growth_gb": (status_kib("VmHWM") - before) / 1e6}
+
+    def page_in():   # the weights, outside the measure
+        with torch.no_grad(), precision_context(args.precision):
+            packed_action_logprobs(model, ids, acts)
+
+    growth = peak_growth_gb(page_in, lambda: update_step(model, ids, acts, LAYOUTS[args.memory_child], args.precision))
+    return {"peak_growth_gb": growth}
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[2]
 PHASES = ("load", "rollout", "reflect", "scoring", "update", "optimizer", "fit", "evaluation", "agreement",
@@ -37,6 +38,18 @@ def status_kib(field: str) -> int:
             if line.startswith(field + ":"):
                 return int(line.split()[1])
     raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+def peak_growth_gb(warm_up: Callable[[], object], measured: Callable[[], object]) -> float:
+    """How far (GB) the peak resident set rises over the resident set while ``measured()`` runs,
+    after ``warm_up()`` (e.g. a no-grad forward that pages the weights in) ran outside the measure:
+    ``VmHWM`` is reset to the current resident set through ``/proc/self/clear_refs`` first."""
+    warm_up()
+    with open("/proc/self/clear_refs", "w") as handle:   # "5" resets VmHWM to the current RSS
+        handle.write("5")
+    before = status_kib("VmRSS")
+    measured()
+    return (status_kib("VmHWM") - before) / 1e6
 
 
 class PhaseMemory:
