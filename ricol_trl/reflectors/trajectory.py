@@ -521,7 +521,7 @@ def _subgoal_in_view(stage: Stage, view: BabyAIView, key_colors: Iterable[str] =
     """Whether ``view`` shows the object the stage needs next: for a door to open that the map shows
     locked (``key_colors``: the colours of such doors), its key until that key is carried; the object
     to put something next to once that something is carried; else the stage's own object."""
-    keys = {color for color in key_colors}
+    keys = set(key_colors)
     if stage.role == "open" and keys and not (view.carrying is not None and view.carrying[1] == "key"
                                                and view.carrying[0] in keys):
         return any(thing.kind == "key" and thing.color in keys for _, _, thing in view.objects)
@@ -563,8 +563,9 @@ class BabyAITrajectoryReflector(Reflector):
         max_states: search budget per step (past it the step gets no feedback).
         unseen: what to say at a step whose own observation shows no object of the current
             subgoal (for a door to open that the map shows locked: no key of it, until that key
-            is carried -- the object the expert's ``"search"`` rule looks for too). ``"hindsight"`` (default): the search's label toward where later steps saw
-            it (what the observation of that step alone does not tell). ``"search"``:
+            is carried -- the object the expert's ``"search"`` rule looks for too).
+            ``"hindsight"`` (default): the search's label toward where later steps saw it (what
+            the observation of that step alone does not tell). ``"search"``:
             :data:`~ricol_trl.reflectors.babyai.SEARCH_ACTION` (``"turn left"``), the same for
             every such view -- a label the observation determines, as the privileged expert's
             ``unseen="search"`` -- with ``optimal_actions=["turn left"]``; steps whose view shows
