@@ -45,35 +45,3 @@ def test_the_memory_profile_charges_every_phase_of_a_tiny_run(tmp_path):
     assert all(phase["peak_mib"] >= phase["rss_at_start_mib"] > 0 for phase in result["phases"].values())
     assert result["peak_rss_mib"] >= max(phase["peak_mib"] for phase in result["phases"].values())
     assert (tmp_path / "memory.json").is_file()
-
-
-_AFTER_A_LARGE_FREE = """
-import sys, torch
-from ricol_trl.trainer import heap
-def resident_mib():
-    with open("/proc/self/status") as handle:
-        return next(int(line.split()[1]) for line in handle if line.startswith("VmRSS:")) / 1024
-if sys.argv[1] == "fixed":
-    assert heap.return_large_blocks_at_free()
-large = torch.ones(8 * 1024 * 1024)
-del large                                # a freed 32 MiB block: glibc raises its mmap threshold to it
-blocks = [torch.ones(256 * 1024) for _ in range(300)]   # 300 MiB in 1 MiB blocks
-keep = torch.ones(256 * 1024)            # allocated last: free() alone cannot shrink the heap from its top
-filled = resident_mib()
-del blocks
-print(filled - resident_mib())
-"""
-
-
-@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
-def test_a_fixed_mmap_threshold_returns_large_blocks_at_free():
-    import subprocess
-    import sys
-
-    returned = {how: float(subprocess.run([sys.executable, "-c", _AFTER_A_LARGE_FREE, how], check=True,
-                                          capture_output=True, text=True).stdout.split()[-1])
-                for how in ("dynamic", "fixed")}
-    assert returned["dynamic"] < 100, returned   # the raised threshold put the 1 MiB blocks in the heap
-    assert returned["fixed"] > 250, returned     # each was its own mapping, unmapped by free()
-    with pytest.raises(ValueError, match="threshold"):
-        heap.return_large_blocks_at_free(-1)

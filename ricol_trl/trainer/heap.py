@@ -5,15 +5,11 @@ activations, a scoring batch's logits) in its heap for later reuse, so the resid
 process grows to the sum of what several phases left fragmented, not to the largest phase's need.
 ``malloc_trim(0)`` hands every whole free page of the heap back (``madvise(MADV_DONTNEED)``):
 the pages stay mapped and are faulted in again, zeroed, when a later allocation touches them.
-Blocks above glibc's *mmap threshold* get a mapping of their own, which ``free`` unmaps at once;
-but glibc raises that threshold (from 128 KiB up to 32 MiB) each time such a block is freed, so
-after the first large tensor is freed most activations land in the heap instead and outlive
-their use there. :func:`return_large_blocks_at_free` fixes the threshold, which stops the raising.
 
-Both are calls into the C library where it has them (glibc on Linux) and no-ops elsewhere. With
-``RICOLConfig.release_memory`` set, :class:`~ricol_trl.trainer.RICOLTrainer` fixes the threshold
-when it is built and calls :func:`release_freed_memory` after each iteration's collection, every
-optimizer step and each evaluation (docs/trainer.md, "Memory", has the measurement).
+:func:`release_freed_memory` is that call where the C library has it (glibc on Linux) and a no-op
+elsewhere; :class:`~ricol_trl.trainer.RICOLTrainer` calls it after each iteration's collection,
+every optimizer step and each evaluation when ``RICOLConfig.release_memory`` is set
+(docs/trainer.md, "Memory", has the measurement).
 """
 
 from __future__ import annotations
@@ -22,30 +18,21 @@ import ctypes
 import ctypes.util
 import functools
 
-__all__ = ["release_freed_memory", "can_release", "return_large_blocks_at_free", "MMAP_THRESHOLD"]
-
-#: glibc's initial mmap threshold (bytes), kept fixed by :func:`return_large_blocks_at_free`
-MMAP_THRESHOLD = 128 * 1024
-_M_MMAP_THRESHOLD = -3   # mallopt's parameter number in glibc's malloc.h
+__all__ = ["release_freed_memory", "can_release"]
 
 
-@functools.lru_cache(maxsize=None)
-def _glibc_function(name: str, argtypes: tuple):
-    """A glibc allocator function (``malloc_trim``, ``mallopt``), or ``None`` where the C library
-    has none (musl, macOS, Windows)."""
-    library = ctypes.util.find_library("c")
-    if library is None:
+@functools.lru_cache(maxsize=1)
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or ``None`` where the C library has none (musl, macOS, Windows)."""
+    name = ctypes.util.find_library("c")
+    if name is None:
         return None
     try:
-        function = getattr(ctypes.CDLL(library), name)
+        trim = getattr(ctypes.CDLL(name), "malloc_trim")
     except (OSError, AttributeError):
         return None
-    function.argtypes, function.restype = list(argtypes), ctypes.c_int
-    return function
-
-
-def _malloc_trim():
-    return _glibc_function("malloc_trim", (ctypes.c_size_t,))
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
 
 
 def can_release() -> bool:
@@ -61,17 +48,3 @@ def release_freed_memory() -> bool:
     """
     trim = _malloc_trim()
     return bool(trim(0)) if trim is not None else False
-
-
-def return_large_blocks_at_free(threshold: int = MMAP_THRESHOLD) -> bool:
-    """Fix glibc's mmap threshold at ``threshold`` bytes for the rest of the process, so every
-    block at least that large is mapped on its own and returned to the operating system by
-    ``free``; ``True`` if the C library took the setting (``False``: no glibc, nothing changed).
-
-    It changes where blocks live, not what they hold: results are the same. Each large block then
-    costs a ``mmap``/``munmap`` pair and its pages' first-touch faults (system time).
-    """
-    if threshold < 0:
-        raise ValueError(f"threshold must be >= 0 bytes, got {threshold}")
-    mallopt = _glibc_function("mallopt", (ctypes.c_int, ctypes.c_int))
-    return bool(mallopt(_M_MMAP_THRESHOLD, int(threshold))) if mallopt is not None else False

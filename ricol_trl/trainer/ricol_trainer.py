@@ -87,16 +87,13 @@ class _IterationSchedule(TrainerCallback):
 
 
 class _ReleaseFreedMemory(TrainerCallback):
-    """``RICOLConfig.release_memory``: large blocks returned to the system when freed (from
-    construction on), and the heap's freed pages handed back (:mod:`.heap`) after every
+    """``RICOLConfig.release_memory``: hand the heap's freed pages back (:mod:`.heap`) after every
     optimizer step and each evaluation, and where the trainer calls :meth:`release` (after an
     iteration's collection); ``releases`` counts the calls."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
         self.releases = 0
-        if enabled:
-            heap.return_large_blocks_at_free()
 
     def release(self) -> None:
         if self.enabled:
