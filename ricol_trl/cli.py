@@ -136,7 +136,7 @@ class TrainScriptArguments:
                                                                         "'brief', 'action' or 'recommend'; default: the reflector's)."})
     reflector_unseen: str | None = field(default=None, metadata={"help": "BabyAI expert and trajectory reflectors: what they recommend "
                                                                          "while the mission's object is out of view (expert: 'plan' or 'search'; "
-                                                                         "trajectory: 'hindsight' or 'search'; default: the reflector's)."})
+                                                                         "trajectory: 'hindsight', 'search' or 'advance'; default: the reflector's)."})
     reflector_model: str | None = field(default=None, metadata={"help": "Model name for reflector='openai'."})
     reflector_base_url: str | None = field(default=None, metadata={"help": "Endpoint for reflector='openai' (API key from OPENAI_API_KEY)."})
     reflector_prompt: str = field(default="default", metadata={"help": "LLM reflectors ('openai', 'self'): 'default' (one request per "

@@ -361,3 +361,23 @@ def test_the_command_line_refuses_the_trajectory_reflector_outside_babyai(tmp_pa
     assert main(["train", "--model", "tiny", "--env", "babyai/goto,keydoor", "--reflector", "trajectory",
                  "--output_dir", str(tmp_path / "run"), "--use_cpu", "true"]) == 1
     assert "BabyAI-Text episodes only" in capsys.readouterr().err
+
+
+def test_unseen_advance_goes_forward_where_the_cell_ahead_is_free_and_turns_where_it_is_blocked():
+    free = "a wall 3 steps forward\na wall 1 step left"
+    blocked = "a wall 1 step forward\na wall 2 steps right"
+    rows = _episode("go to the red ball", [(free, "turn left"), (free, "turn left"), (blocked, "turn right")],
+                    "a wall 4 steps forward\na red ball 2 steps right")
+    advance = make_reflector("trajectory", "babyai/goto", unseen="advance")
+    labels = advance.reflect([rows])[0]
+    # out of view and free ahead: "go forward", also where the agent turned (spinning in place is
+    # not labelled with another turn); blocked ahead: the search's "turn left"
+    assert [r.recommended_action for r in labels] == ["go forward", "go forward", "turn left"]
+    assert [r.optimal_actions for r in labels] == [["go forward"], ["go forward"], ["turn left"]]
+    assert labels[0].feedback == "'go forward' is the best action here."
+    searching = make_reflector("trajectory", "babyai/goto", unseen="search").reflect([rows])[0]
+    assert [r.recommended_action for r in searching] == ["turn left"] * 3
+    # the target in view: planned as with the other rules
+    seen = _episode("go to the red ball", [("a red ball 2 steps forward", "go forward")], "a red ball 1 step forward")
+    assert advance.reflect([seen])[0] == BabyAITrajectoryReflector().reflect([seen])[0]
+    assert len({BabyAITrajectoryReflector(unseen=u).fingerprint() for u in BabyAITrajectoryReflector.UNSEEN}) == 3

@@ -132,7 +132,7 @@ def make_reflector(name: str, env_id: str, **options: Any) -> Reflector:
         if options.pop("style", "action") != "action":
             raise ValueError("the trajectory reflector has a single phrasing (the expert's 'action' style): "
                              "leave reflector_style unset")
-        cls = BabyAITrajectoryReflector   # unseen: "hindsight" (default) or "search"
+        cls = BabyAITrajectoryReflector   # unseen: "hindsight" (default), "search" or "advance"
     else:
         raise ValueError(f"unknown reflector {name!r}: expected one of {list(REFLECTOR_NAMES)}")
     try:

@@ -569,7 +569,10 @@ class BabyAITrajectoryReflector(Reflector):
             :data:`~ricol_trl.reflectors.babyai.SEARCH_ACTION` (``"turn left"``), the same for
             every such view -- a label the observation determines, as the privileged expert's
             ``unseen="search"`` -- with ``optimal_actions=["turn left"]``; steps whose view shows
-            the object are labelled as with ``"hindsight"``. Still trajectory-only.
+            the object are labelled as with ``"hindsight"``. ``"advance"``: as ``"search"``, but
+            ``"go forward"`` where the cell ahead is free (empty, or an open door) and ``"turn
+            left"`` only where it is blocked -- so a view seen while spinning in place is not
+            labelled with another turn. Still trajectory-only.
 
     Known gaps: the search walks around objects it does not need in hand, where the planner may
     move them (the object to put another next to, toward it; a goto target, toward the object to
@@ -584,7 +587,7 @@ class BabyAITrajectoryReflector(Reflector):
     #: ``"search"`` rule looks for the key of a locked door to open before the door.
     version = 2
 
-    UNSEEN = ("hindsight", "search")
+    UNSEEN = ("hindsight", "search", "advance")
 
     def __init__(self, max_states: int = 50_000, unseen: str = "hindsight"):
         if int(max_states) < 1:
@@ -647,10 +650,13 @@ class BabyAITrajectoryReflector(Reflector):
         subgoal = f"{verb} {stage.desc.noun()}" + (f" next to {stage.fixed.noun()}" if stage.fixed else "")
         if stage.role == "goto" and stage.desc.matches(view.front()):
             return Reflection(feedback=None, raw=json.dumps({"reason": "the target is already in front", "subgoal": subgoal}))
-        if self.unseen == "search" and not _subgoal_in_view(stage, view, search.key_colors):
+        if self.unseen != "hindsight" and not _subgoal_in_view(stage, view, search.key_colors):
             raw = json.dumps({"reason": "the subgoal's object is out of this step's view", "subgoal": subgoal})
-            return Reflection(feedback=self.feedback_for(rows[t], SEARCH_ACTION), raw=raw,
-                              recommended_action=SEARCH_ACTION, optimal_actions=[SEARCH_ACTION])
+            action = SEARCH_ACTION
+            if self.unseen == "advance" and (view.front() is None or view.front().passable):
+                action = "go forward"
+            return Reflection(feedback=self.feedback_for(rows[t], action), raw=raw,
+                              recommended_action=action, optimal_actions=[action])
         found = search.search(start, self.max_states)
         if found is None:
             wanted = [s.desc for s in mission.stages[k:]] + [s.fixed for s in mission.stages[k:] if s.fixed]
@@ -695,4 +701,4 @@ class BabyAITrajectoryReflector(Reflector):
         return out  # type: ignore[return-value]
 
     def __repr__(self) -> str:
-        return f"BabyAITrajectoryReflector(max_states={self.max_states})"
+        return f"BabyAITrajectoryReflector(max_states={self.max_states}, unseen={self.unseen!r})"
