@@ -317,3 +317,20 @@ def test_target_label_mass_reads_what_pi_star_puts_on_the_named_action():
     assert (named["base_mass"], named["critic_mass_with_feedback"]) == (0.2, 0.8)
     assert bench.iteration_mass(critic_rows)["actions_taken"] == {"turn left": 2, "go forward": 1}
     assert "base_mass" not in mass["by_label"]["go forward"] and mass["actions_taken"] is None
+    assert mass["after_three_left_turns"] is None    # no episode_id / step columns
+
+
+def test_target_label_mass_counts_the_labels_of_steps_after_three_left_turns():
+    import datasets
+
+    bench = load_benchmark("signal/target_label_mass")
+    # episode "a" (rows out of order): four left turns, then forward; episode "b": two turns only
+    played = {"a": ["turn left"] * 4 + ["go forward", "turn left"], "b": ["turn left", "turn left", "go forward"]}
+    labels = {"a": ["turn left", "turn left", "go forward", "turn left", "", "turn left"],
+              "b": ["turn left"] * 3}
+    rows = [{"episode_id": e, "step": t, "action_played": a, "feedback_action": [labels[e][t]]}
+            for e in played for t, a in enumerate(played[e])]
+    census = bench.labels_after_left_turns(datasets.Dataset.from_list(rows[::-1]))
+    # after three turns: a's steps 3 (labelled "turn left") and 4 (no label); the run resets after forward
+    assert census == {"steps": 2, "labelled": {"": 1, "turn left": 1}}
+    assert bench.labels_after_left_turns(datasets.Dataset.from_list(rows), turns=1)["steps"] == 6
