@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 from types import ModuleType
 
@@ -19,3 +20,12 @@ def load_benchmark(name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def run_benchmark(name: str, args: list[str], folder: Path) -> dict:
+    """Run ``benchmarks/<name>.py``'s ``main(args + ["--output", <a file in folder>])`` and return
+    its result, after checking that the JSON it wrote is that result."""
+    out = Path(folder) / f"{Path(name).name}.json"
+    result = load_benchmark(name).main([*args, "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    return result

@@ -5,13 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
-from benchmark_loader import load_benchmark
+from benchmark_loader import load_benchmark, run_benchmark
 
 
 def test_goto_eval_reports_greedy_and_sampled_success_with_intervals(tmp_path):
-    out = tmp_path / "eval.json"
-    results = load_benchmark("learning/goto_eval").main(["none", "--model", "tiny", "--episodes", "2", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    results = run_benchmark("learning/goto_eval", ["none", "--model", "tiny", "--episodes", "2"], tmp_path)
     for mode in ("greedy", "sampled"):
         low, high = results[mode]["interval"]
         assert results[mode]["episodes"] == 2 and 0.0 <= low <= results[mode]["success_rate"] <= high <= 1.0
@@ -108,10 +106,8 @@ def test_goto_learning_runs_the_grpo_baseline_with_its_evaluation(tmp_path):
 
 @pytest.mark.slow
 def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp_path):
-    out = tmp_path / "cost.json"
-    result = load_benchmark("cost/iteration_cost").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
-                                                    "--repeats", "1", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("cost/iteration_cost",
+                           ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--repeats", "1"], tmp_path)
     (round_,) = result["rounds"]
     assert round_["same_rows"] and round_["F"] > 0   # one rollout seed and a fresh adapter: the same episodes
     assert round_["ricol_reference"]["time/reflect"] > 0 and round_["rwr"]["time/reflect"] < round_["ricol"]["time/reflect"]
@@ -121,10 +117,8 @@ def test_iteration_cost_measures_every_phase_of_each_method_on_the_same_rows(tmp
 
 @pytest.mark.slow
 def test_update_precision_times_both_precisions_on_the_same_states(tmp_path):
-    out = tmp_path / "precision.json"
-    result = load_benchmark("cost/update_precision").main(["--model", "tiny", "--states", "4", "--batch-size", "2",
-                                                          "--rounds", "2", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("cost/update_precision",
+                           ["--model", "tiny", "--states", "4", "--batch-size", "2", "--rounds", "2"], tmp_path)
     first, second = result["rounds"]
     assert (first["first"], second["first"]) == ("fp32", "bf16")   # the order alternates
     for round_ in result["rounds"]:
@@ -136,10 +130,8 @@ def test_update_precision_times_both_precisions_on_the_same_states(tmp_path):
 
 @pytest.mark.slow
 def test_folded_rows_benchmark_times_both_layouts_and_measures_memory_apart(tmp_path):
-    out = tmp_path / "folded.json"
-    result = load_benchmark("cost/folded_rows").main(["--model", "tiny", "--states", "4", "--batch-size", "2",
-                                                     "--rounds", "2", "--precision", "fp32", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("cost/folded_rows",
+                           ["--model", "tiny", "--states", "4", "--batch-size", "2", "--rounds", "2", "--precision", "fp32"], tmp_path)
     for key in ("update_seconds_per_state", "scoring_seconds_per_state"):
         assert set(result[key]) == {"fold", "rows"} and all(len(v) == 2 and min(v) > 0 for v in result[key].values())
     assert len(result["update_ratio_fold_over_rows"]["per_round"]) == 2
@@ -152,10 +144,8 @@ def test_folded_rows_benchmark_times_both_layouts_and_measures_memory_apart(tmp_
 
 @pytest.mark.slow
 def test_chunked_update_benchmark_times_every_layout_and_gets_one_pass_gradient(tmp_path):
-    out = tmp_path / "chunked.json"
-    result = load_benchmark("cost/chunked_update").main(["--model", "tiny", "--states", "4", "--batch-size", "4",
-                                                        "--chunks", "1,3", "--rounds", "3", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("cost/chunked_update",
+                           ["--model", "tiny", "--states", "4", "--batch-size", "4", "--chunks", "1,3", "--rounds", "3"], tmp_path)
     assert set(result["seconds_per_state"]) == {"one_pass", "chunks_1", "chunks_3"}
     assert all(len(v) == 3 and min(v) > 0 for v in result["seconds_per_state"].values())
     assert set(result["ratio_to_one_pass"]) == {"chunks_1", "chunks_3"}
@@ -166,10 +156,8 @@ def test_chunked_update_benchmark_times_every_layout_and_gets_one_pass_gradient(
 
 @pytest.mark.slow
 def test_one_pass_scoring_benchmark_scores_the_same_rows_both_ways(tmp_path):
-    out = tmp_path / "one_pass.json"
-    result = load_benchmark("cost/one_pass_scoring").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
-                                                          "--rounds", "2", "--precision", "fp32", "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("cost/one_pass_scoring",
+                           ["--model", "tiny", "--episodes", "2", "--max-steps", "4", "--rounds", "2", "--precision", "fp32"], tmp_path)
     assert result["rows"] == 8 and result["rows_with_feedback"] > 0
     assert all(len(v) == 2 and min(v) > 0 for v in result["seconds_per_row"].values())
     # the shared observation runs once: fewer tokens, the same scores to float rounding
@@ -202,10 +190,8 @@ def test_update_sweep_trains_every_point_on_the_same_rows_and_resumes(tmp_path):
 
 @pytest.mark.slow
 def test_precision_effect_compares_every_precision_on_the_same_states(tmp_path):
-    out = tmp_path / "precision.json"
-    result = load_benchmark("signal/precision_effect").main(["--model", "tiny", "--episodes", "2", "--max-steps", "4",
-                                                      "--output", str(out)])
-    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    result = run_benchmark("signal/precision_effect",
+                           ["--model", "tiny", "--episodes", "2", "--max-steps", "4"], tmp_path)
     assert result["states"] >= 2 and result["judged_states"] >= 1
     for name in ("bf16", "bf16_head_fp32"):
         figures = result[name]
