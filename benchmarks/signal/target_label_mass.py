@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def labels_after_left_turns(rows: datasets.Dataset, turns: int = 3) -> dict | None:
     """The steps that follow ``turns`` or more left turns in a row within their episode (in step
     order), and the action each was labelled with (``""``: no label); ``None`` without the
-    ``episode_id`` and ``step`` columns."""
+    ``episode_id``, ``step`` and ``feedback_action`` columns."""
     if not {"episode_id", "step", "feedback_action"} <= set(rows.column_names):
         return None
     played = "action_played" if "action_played" in rows.column_names else "action"

@@ -648,12 +648,13 @@ class BabyAITrajectoryReflector(Reflector):
         stage = mission.stages[k]
         verb = {"goto": "go to", "pickup": "pick up", "open": "open", "putnext": "put"}[stage.role]
         subgoal = f"{verb} {stage.desc.noun()}" + (f" next to {stage.fixed.noun()}" if stage.fixed else "")
-        if stage.role == "goto" and stage.desc.matches(view.front()):
+        front = view.front()
+        if stage.role == "goto" and stage.desc.matches(front):
             return Reflection(feedback=None, raw=json.dumps({"reason": "the target is already in front", "subgoal": subgoal}))
         if self.unseen != "hindsight" and not _subgoal_in_view(stage, view, search.key_colors):
             raw = json.dumps({"reason": "the subgoal's object is out of this step's view", "subgoal": subgoal})
             action = SEARCH_ACTION
-            if self.unseen == "advance" and (view.front() is None or view.front().passable):
+            if self.unseen == "advance" and (front is None or front.passable):
                 action = "go forward"
             return Reflection(feedback=self.feedback_for(rows[t], action), raw=raw,
                               recommended_action=action, optimal_actions=[action])
