@@ -92,6 +92,9 @@ class PhaseMemory:
         setattr(owner, attribute, wrapped)
 
     def __enter__(self):
+        # the phase running at the start (load) is charged now, as phase() charges each phase on
+        # entry: a load shorter than one interval would otherwise have no sample at all
+        self._charge(self.stack[-1], status_kib("VmRSS") / 1024)
         self._thread.start()
         return self
 
