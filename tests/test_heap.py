@@ -45,3 +45,14 @@ def test_the_memory_profile_charges_every_phase_of_a_tiny_run(tmp_path):
     assert all(phase["peak_mib"] >= phase["rss_at_start_mib"] > 0 for phase in result["phases"].values())
     assert result["peak_rss_mib"] >= max(phase["peak_mib"] for phase in result["phases"].values())
     assert (tmp_path / "memory.json").is_file()
+
+
+def test_the_memory_profile_charges_the_starting_phase_even_before_its_first_sample():
+    from benchmark_loader import load_benchmark
+
+    profile = load_benchmark("cost/memory_profile")
+    with profile.PhaseMemory(interval=60.0) as memory:   # no sample would come for a minute
+        with memory.phase("rollout"):
+            pass
+    assert set(memory.phases) == {"load", "rollout"}
+    assert all(entry["samples"] >= 1 and entry["peak_mib"] > 0 for entry in memory.phases.values())
