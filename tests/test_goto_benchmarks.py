@@ -320,3 +320,25 @@ def test_target_label_mass_counts_the_labels_of_steps_after_three_left_turns():
     # after three turns: a's steps 3 (labelled "turn left") and 4 (no label); the run resets after forward
     assert census == {"steps": 2, "labelled": {"": 1, "turn left": 1}}
     assert bench.labels_after_left_turns(datasets.Dataset.from_list(rows), turns=1)["steps"] == 6
+
+
+def test_fresh_block_merges_an_earlier_reports_seeds_only_when_it_describes_the_same_runs(tmp_path):
+    bench = load_benchmark("learning/fresh_block")
+    flags = ["--train-arg=--advantage_estimator", "--train-arg=labels"]
+    earlier = {"config": "examples/x.yaml", "env": "babyai/open", "test_block": [1_000_000, 1_000_099],
+               "command": "python benchmarks/learning/fresh_block.py --report-only " + " ".join(flags) + " --note a note",
+               "conditions": {"fp32": {"seeds": [{"seed": 2, "test_success": {"fp32": 0.92}},
+                                                 {"seed": 7, "test_success": {"fp32": 0.5}}]}}}
+    path = tmp_path / "earlier.json"
+    path.write_text(json.dumps(earlier))
+    argv = ["--report-only", "--config", "examples/x.yaml", "--env", "babyai/open", "--conditions", "fp32",
+            "--eval-precisions", "fp32", "--seeds", "0,2", "--workdir", str(tmp_path / "none"),
+            "--output", str(tmp_path / "r.json"), "--merge", str(path), *flags]
+    result = bench.main(argv)
+    (record,) = result["conditions"]["fp32"]["seeds"]   # seed 7 is not asked for; seed 0 has no run anywhere
+    assert record["seed"] == 2 and record["from"] == str(path) and record["test_success"] == {"fp32": 0.92}
+    assert result["conditions"]["fp32"]["acting_fp32"]["pooled"]["rate"] == pytest.approx(0.92)
+    with pytest.raises(ValueError, match="train_args"):   # other flags: other runs, not merged
+        bench.main(argv[:-2] + ["--train-arg=--advantage_estimator", "--train-arg=ricol"])
+    with pytest.raises(ValueError, match="env"):
+        bench.main([a if a != "babyai/open" else "babyai/goto" for a in argv])

@@ -23,7 +23,10 @@ the precision a policy was trained in and the one it acts in are separated.
 Runs are resumable (a finished training or evaluation is kept) and can be split between processes
 with ``--shard i/n``. The report gives, per condition, every seed's test success, the mean with
 its seed-level 95 % t-interval (:func:`ricol_trl.trajectories.seed_interval`) beside the pooled
-Wilson interval, the held-out agreement before training, and the time of each run.
+Wilson interval, the held-out agreement before training, and the time of each run. Seeds whose run
+folders are gone (another session's machine) join a report from the report they were written to,
+``--merge earlier.json``, which must describe the same runs (config, environment, test block,
+``--train-arg`` flags); each such seed keeps ``"from"``.
 
     python benchmarks/learning/fresh_block.py --shard 0/2 & python benchmarks/learning/fresh_block.py --shard 1/2   # ~100 min on 2 cores
     python benchmarks/learning/fresh_block.py --report-only     # the table from what has finished
@@ -112,9 +115,30 @@ def paired_differences(table: dict, precisions: list[str]) -> dict:
     return pairs
 
 
+def earlier_seed_records(report: dict, path: str, args, condition: str) -> list[dict]:
+    """The seed records of ``condition`` in an earlier ``report`` (read from ``path``), each marked with
+    ``"from": path``, for a report whose runs' folders are gone (another session, another machine).
+    The earlier report must describe the same runs: the same config, environment, test block and
+    ``--train-arg`` flags; otherwise a ``ValueError`` names the field that differs."""
+    ours = {"config": args.config, "env": args.env, "test_block": [args.test_seed, args.test_seed + args.episodes - 1],
+            "train_args": args.train_args}
+    theirs = dict(report, train_args=_train_args_of(report.get("command", "")))
+    for field, value in ours.items():
+        if theirs.get(field) != value:
+            raise ValueError(f"--merge {path}: its {field} is {theirs.get(field)!r}, this report's is {value!r}; "
+                             "merge only reports of the same runs")
+    return [dict(record, **{"from": path}) for record in report["conditions"].get(condition, {}).get("seeds", [])]
+
+
+def _train_args_of(command: str) -> list[str]:
+    """The ``--train-arg`` values of a recorded ``fresh_block.py`` command line, in order."""
+    return [word.split("=", 1)[1] for word in command.split() if word.startswith("--train-arg=")]
+
+
 def report(args) -> dict:
     from ricol_trl.trajectories import seed_interval, success_interval
 
+    earlier = [(path, json.loads(Path(path).read_text())) for path in args.merge]
     table: dict = {}
     for condition in args.conditions:
         seeds = []
@@ -138,6 +162,13 @@ def report(args) -> dict:
                 "training_success": [r.get("success_rate") for r in summary.get("iterations", [])],
                 **{k: round(v, 1) for k, v in times.items()},
             })
+        found = {s["seed"] for s in seeds}
+        for path, report_ in earlier:   # a seed run here wins over the same seed in an earlier report
+            for record in earlier_seed_records(report_, path, args, condition):
+                if record["seed"] in args.seeds and record["seed"] not in found:
+                    seeds.append(record)
+                    found.add(record["seed"])
+        seeds.sort(key=lambda s: s["seed"])
         entry: dict = {"seeds": seeds}
         for precision in args.eval_precisions:   # one summary per precision it acts in, over the seeds evaluated so
             rates = [s["test_success"][precision] for s in seeds if precision in s["test_success"]]
@@ -177,6 +208,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--output", default="docs/benchmarks/goto_fresh_block.json")
     parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (seed, condition) pair from the i-th")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--merge", action="append", default=[], metavar="REPORT.json",
+                        help="an earlier report of the same runs whose folders are gone: its seeds that are in --seeds "
+                             "and not in --workdir join this report, marked with where they came from (repeatable)")
     parser.add_argument("--note", default="", help="how the runs were made, when not all by this command (kept in the report)")
     parser.add_argument("--env", default=None,
                         help="environment trained and evaluated on (default: the config's env), e.g. babyai/pickup")
