@@ -56,3 +56,23 @@ def test_the_memory_profile_charges_the_starting_phase_even_before_its_first_sam
             pass
     assert set(memory.phases) == {"load", "rollout"}
     assert all(entry["samples"] >= 1 and entry["peak_mib"] > 0 for entry in memory.phases.values())
+
+
+def test_the_fresh_clone_benchmark_reads_peak_memory_and_times_from_time_verbose(tmp_path):
+    from benchmark_loader import load_benchmark
+
+    fresh_clone = load_benchmark("cost/fresh_clone")
+    # a real process that holds ~300 MB: /usr/bin/time's peak resident set must see it
+    hold = "python3 -c 'import time; b = bytearray(300 * 10**6); b[::4096] = b\"x\" * len(b[::4096]); time.sleep(0.2)'"
+    measured = fresh_clone.timed(hold, tmp_path, tmp_path / "job.log")
+    assert measured["peak_rss_kb"] > 290_000
+    assert 0.2 <= measured["wall_seconds"] < 60 and measured["user_seconds"] >= 0 and measured["system_seconds"] >= 0
+    assert "$ python3 -c" in (tmp_path / "job.log").read_text()
+    with pytest.raises(RuntimeError, match="job.log"):   # a failing part names the log that holds its output
+        fresh_clone.timed("exit 3", tmp_path, tmp_path / "job.log")
+    with pytest.raises(ValueError, match="peak_rss_kb"):
+        fresh_clone.parse_time_verbose("\tElapsed (wall clock) time (h:mm:ss or m:ss): 1:02:03\n")
+    hours = "\n".join(["\tElapsed (wall clock) time (h:mm:ss or m:ss): 1:02:03", "\tUser time (seconds): 2.5",
+                       "\tSystem time (seconds): 0.5", "\tMaximum resident set size (kbytes): 1234"])
+    assert fresh_clone.parse_time_verbose(hours) == {"wall_seconds": 3723.0, "user_seconds": 2.5,
+                                                     "system_seconds": 0.5, "peak_rss_kb": 1234}
