@@ -31,6 +31,8 @@ lora_alpha: 16
 epochs_per_iteration: 1
 per_device_train_batch_size: 8
 learning_rate: 0.001
+update_chunk_size: 1        # the micro-batch's states one at a time after its shared prefix: same gradient, less memory
+release_memory: true        # freed heap pages back to the OS between phases (docs/trainer.md: Memory)
 
 # evaluation: greedy, before and after, on held-out seeds at the environment's own step cap
 eval_episodes: 20
