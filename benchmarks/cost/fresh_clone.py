@@ -113,6 +113,7 @@ def main(argv=None) -> dict:
     install = timed(INSTALL, workdir, log)
     job = timed(activate + train, workdir, log)
     result: dict = {
+        "benchmark_command": " ".join(["python", "benchmarks/cost/fresh_clone.py", *map(shlex.quote, argv or sys.argv[1:])]),
         "command": f"{INSTALL} && {train}",
         "commit": commit,
         "machine": where,

@@ -148,7 +148,8 @@ class RICOLConfig(TrainingArguments):
             backward inside a micro-batch (:func:`ricol_trl.losses.target_loss_backward`): the
             micro-batch's shared prefix runs once, its states in chunks of this size, and the
             gradient is the one pass's (to float rounding) for less memory (fp32, folded rows:
-            chunks of 2 measured at one pass's speed, chunks of 1 at 1.2x; docs/trainer.md, "Memory").
+            chunks of 2 measured at one pass's speed, chunks of 1 at 1.2x; on a CPU with native bf16
+            1.19x and 1.48x, so it stays off in the main job; docs/trainer.md, "Memory").
             ``0`` (default) runs
             the micro-batch in one pass. Used in a single process without ``kl_coef``; elsewhere the
             micro-batch runs in one pass.
