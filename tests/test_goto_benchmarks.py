@@ -342,3 +342,7 @@ def test_fresh_block_merges_an_earlier_reports_seeds_only_when_it_describes_the_
         bench.main(argv[:-2] + ["--train-arg=--advantage_estimator", "--train-arg=ricol"])
     with pytest.raises(ValueError, match="env"):
         bench.main([a if a != "babyai/open" else "babyai/goto" for a in argv])
+    # the same flags recorded the other way argparse takes a value that is not a flag itself
+    spaced = dict(earlier, command=earlier["command"].replace("--train-arg=labels", "--train-arg labels"))
+    path.write_text(json.dumps(spaced))
+    assert bench.main(argv)["conditions"]["fp32"]["seeds"][0]["seed"] == 2

@@ -131,8 +131,12 @@ def earlier_seed_records(report: dict, path: str, args, condition: str) -> list[
 
 
 def _train_args_of(command: str) -> list[str]:
-    """The ``--train-arg`` values of a recorded ``fresh_block.py`` command line, in order."""
-    return [word.split("=", 1)[1] for word in command.split() if word.startswith("--train-arg=")]
+    """The ``--train-arg`` values of a recorded ``fresh_block.py`` command line, in order, written
+    either way argparse takes them (``--train-arg=V`` or ``--train-arg V``)."""
+    words = command.split()
+    return [word.split("=", 1)[1] if word.startswith("--train-arg=") else words[i + 1]
+            for i, word in enumerate(words)
+            if word.startswith("--train-arg=") or (word == "--train-arg" and i + 1 < len(words))]
 
 
 def report(args) -> dict:
