@@ -82,3 +82,12 @@ def test_eval_configs_inherit_too(tmp_path, capsys):
 def test_each_task_recipe_runs_as_written(task, tmp_path, capsys):
     summary = run_example_shrunk(TASK_EXAMPLES[f"babyai/{task}"], tmp_path / "run", capsys, max_episode_steps=4)
     assert summary["iterations"][0]["rows"] > 0
+
+
+@pytest.mark.parametrize("name", ["train_babaisai_goto_win", "train_babaisai_goto_win_distill"])
+def test_each_babaisai_recipe_runs_as_written(name, tmp_path, capsys):
+    summary = run_example_shrunk(ROOT / "examples" / f"{name}.yaml", tmp_path / "run", capsys, max_episode_steps=4)
+    record = summary["iterations"][0]
+    assert record["rows"] > 0 and record["update_steps"] > 0
+    # the planner names a move at every step of an unsolved level: every row has a target to fit
+    assert record["feedback_fraction"] == 1.0
