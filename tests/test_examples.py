@@ -84,7 +84,7 @@ def test_each_task_recipe_runs_as_written(task, tmp_path, capsys):
     assert summary["iterations"][0]["rows"] > 0
 
 
-@pytest.mark.parametrize("name", ["train_babaisai_goto_win", "train_babaisai_goto_win_distill"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in TRAIN_EXAMPLES if p.stem.startswith("train_babaisai_")))
 def test_each_babaisai_recipe_runs_as_written(name, tmp_path, capsys):
     summary = run_example_shrunk(ROOT / "examples" / f"{name}.yaml", tmp_path / "run", capsys, max_episode_steps=4)
     record = summary["iterations"][0]
