@@ -84,9 +84,9 @@ def test_each_task_recipe_runs_as_written(task, tmp_path, capsys):
     assert summary["iterations"][0]["rows"] > 0
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in TRAIN_EXAMPLES if p.stem.startswith("train_babaisai_")))
-def test_each_babaisai_recipe_runs_as_written(name, tmp_path, capsys):
-    summary = run_example_shrunk(ROOT / "examples" / f"{name}.yaml", tmp_path / "run", capsys, max_episode_steps=4)
+@pytest.mark.parametrize("path", [p for p in TRAIN_EXAMPLES if p.stem.startswith("train_babaisai_")], ids=lambda p: p.stem)
+def test_each_babaisai_recipe_runs_as_written(path, tmp_path, capsys):
+    summary = run_example_shrunk(path, tmp_path / "run", capsys, max_episode_steps=4)
     record = summary["iterations"][0]
     assert record["rows"] > 0 and record["update_steps"] > 0
     # the planner names a move at every step of an unsolved level: every row has a target to fit
