@@ -47,13 +47,16 @@ def babyai_messages(i: int, instruction: str = INSTRUCTION):
 
 def lora_model(arch="llama", seed=0):
     """A tiny model with an all-linear LoRA whose B matrices are non-zero (so every LoRA weight
-    gets a gradient) and its tokenizer."""
+    gets a gradient) and its tokenizer; the same ``seed`` gives the same weights, LoRA's included
+    (PEFT draws its A matrices from the global generator, whose state depends on earlier tests)."""
     model, tokenizer = make_tiny_model(arch, seed=seed)
     model = get_peft_model(model, LoraConfig(r=4, lora_alpha=8, target_modules="all-linear", lora_dropout=0.0))
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, weight in model.named_parameters():
-            if "lora_B" in name:
+            if "lora_A" in name:   # PEFT's own scale: uniform in +-1/sqrt(fan_in)
+                weight.copy_((torch.rand(weight.shape, generator=generator) * 2 - 1) / weight.shape[1] ** 0.5)
+            elif "lora_B" in name:
                 weight.copy_(torch.randn(weight.shape, generator=generator) * 0.3)
     return model, tokenizer
 
@@ -274,12 +277,14 @@ def test_bf16(precision):
     valid = fp32[1]
     flat = {name: torch.cat([g.float().flatten() for g in step[3].values()]) for name, step in
             (("shared", shared), ("unshared", unshared), ("fp32", fp32))}
-    # bf16 rounding (~3 significant digits) bounds the agreement, shared vs unshared and vs fp32
+    # bf16 rounding (~3 significant digits) bounds the agreement, shared vs unshared and vs fp32.
+    # Shared vs unshared gradients: cosine >= 0.9996 over LoRA seeds 0-19 (AMD EPYC, 1 and 2
+    # threads), while a prefix run one position off gives 0.991-0.996, so 0.999 tells them apart
     assert torch.allclose(shared[0][valid].float(), unshared[0][valid].float(), atol=2e-2)
     assert torch.allclose(shared[0][valid].float(), fp32[0][valid], atol=5e-2)
     assert torch.nn.functional.cosine_similarity(flat["shared"], flat["unshared"], dim=0) > 0.999
-    # pure bf16 weights also round the LoRA matrices and their gradients (cosine 0.98 with one
-    # thread, where the accumulation order differs); autocast keeps fp32 weights
+    # pure bf16 weights also round the LoRA matrices and their gradients (cosine >= 0.996 with fp32
+    # over the same seeds); autocast keeps fp32 weights
     floor = 0.99 if precision == "autocast" else 0.95
     assert torch.nn.functional.cosine_similarity(flat["shared"], flat["fp32"], dim=0) > floor
 
