@@ -49,6 +49,7 @@ __all__ = [
     "GIGPO_MODES",
     "ESTIMATORS",
     "REFLECTED_ESTIMATORS",
+    "POLICY_FREE_ESTIMATORS",
 ]
 
 #: every advantage estimator: RICL's in-context advantage, the expert ceiling (no advantage: pi*
@@ -57,6 +58,9 @@ __all__ = [
 ESTIMATORS = ("ricl", "expert", "labels", "monte_carlo", "rwr", "gigpo")
 #: the estimators that read a reflector's answers (the others read returns only)
 REFLECTED_ESTIMATORS = ("ricl", "expert", "labels")
+#: the estimators whose target does not depend on the policy that played (pi* is the reflector's
+#: labels or the expert's optimal actions), so an earlier iteration's target is still right later
+POLICY_FREE_ESTIMATORS = ("expert", "labels")
 
 #: Rows of exponentiated log-probabilities must sum to 1 within this tolerance.
 PROB_SUM_ATOL = 1e-3

@@ -867,6 +867,68 @@ def test_labels_estimator_refuses_a_reflector_that_names_no_action(tmp_path):
         config(tmp_path, advantage_estimator="labels", loss_type="token_awr")
 
 
+# ---------------------------------------------------------------------------------- aggregation (DAgger)
+def test_aggregation_draws_the_window_of_earlier_rows_at_the_current_rows_step_count(tmp_path):
+    from ricol_trl.trainer.schedule import aggregated_iterations, steps_for
+
+    assert aggregated_iterations(2, 5) == [4, 3] and aggregated_iterations(-1, 3) == [2, 1, 0]
+    assert aggregated_iterations(0, 3) == [] and aggregated_iterations(3, 1) == [0]
+    trainer = trainer_for(tmp_path, advantage_estimator="labels", aggregate_iterations=1, num_iterations=3,
+                          updates_per_iteration=None, episodes_per_iteration=4, num_envs=4)
+    trainer.train()
+    records = trainer.iteration_records()
+    # the update's step count is that of the iteration's own rows, whatever joins them
+    assert [r["update_steps"] for r in records] == [steps_for(r["rows"], trainer.args) for r in records]
+    # a window of one: each iteration adds the rows of the one before it, and only those
+    assert [r["aggregated_rows"] for r in records] == [0, records[0]["rows"], records[1]["rows"]]
+    assert trainer.state.global_step == sum(r["update_steps"] for r in records)
+    last = trainer._buffer
+    assert len(last) == records[2]["rows"] + records[1]["rows"]
+    saved = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0001/rows"))
+    assert [r["prompt_ids"] for r in last[records[2]["rows"]:]] == [encode_prompt(trainer.processing_class, p)
+                                                                  for p in saved["prompt"]]
+    # with a pool twice the size of the step budget, the micro-batches reach into the earlier rows
+    drawn = {i for batch in trainer._micro_batches for i in batch}
+    assert any(i >= records[2]["rows"] for i in drawn)
+
+
+def test_aggregation_changes_nothing_before_there_is_an_earlier_iteration_and_trains_on_it_after(tmp_path):
+    def run(name, iterations, aggregate):
+        trainer = trainer_for(tmp_path / name, advantage_estimator="labels", aggregate_iterations=aggregate,
+                              num_iterations=iterations)
+        trainer.train()
+        return trainer
+
+    assert same_adapters(run("plain1", 1, 0), run("aggregated1", 1, -1))
+    assert not same_adapters(run("plain2", 2, 0), run("aggregated2", 2, -1))
+
+
+def test_resume_with_aggregation_reads_the_earlier_rows_back_and_ends_where_the_uninterrupted_run_does(tmp_path):
+    common = dict(advantage_estimator="labels", aggregate_iterations=-1, num_iterations=3, updates_per_iteration=2,
+                  save_strategy="steps", save_steps=100)
+    reference = trainer_for(tmp_path / "reference", **common)
+    reference.train()
+    first = trainer_for(tmp_path / "resumed", **common)
+    first.add_callback(StopAt(5))   # in the middle of iteration 2
+    first.train()
+    second = trainer_for(tmp_path / "resumed", **common)
+    second.train(resume_from_checkpoint=str(tmp_path / "resumed/out/checkpoint-5"))
+    assert second.state.global_step == 6
+    assert [r["aggregated_rows"] for r in second.iteration_records()] == [r["aggregated_rows"] for r in
+                                                                         reference.iteration_records()]
+    assert same_adapters(reference, second)
+
+
+def test_aggregation_refuses_targets_of_the_policy_that_played_and_unsaved_rows_naming_the_fix(tmp_path):
+    with pytest.raises(ValueError, match="use advantage_estimator='labels' or 'expert', or set aggregate_iterations=0"):
+        config(tmp_path, aggregate_iterations=2)   # "ricl": pi* = pi_k exp(A / beta)
+    with pytest.raises(ValueError, match="set save_trajectories=True"):
+        config(tmp_path, advantage_estimator="labels", aggregate_iterations=-1, save_trajectories=False)
+    with pytest.raises(ValueError, match="aggregate_iterations must be an integer >= -1"):
+        config(tmp_path, advantage_estimator="labels", aggregate_iterations=-2)
+    config(tmp_path, advantage_estimator="expert", aggregate_iterations=-1)   # accepted
+
+
 # ---------------------------------------------------------------------------------- held-out agreement
 def test_held_out_agreement_is_measured_on_fixed_unseen_states(tmp_path):
     trainer = trainer_for(tmp_path, agreement_states=10, num_iterations=2)

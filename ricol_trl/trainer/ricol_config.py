@@ -15,7 +15,7 @@ from ..advantages import GIGPO_MODES
 from ..losses import DISTILLATION_MODES, LOSS_TYPES
 from ..prompts import DEFAULT_HISTORY_WINDOW, FEEDBACK_POSITIONS, check_history_window
 from ..ricl import GIGPO_ANCHORS
-from ..advantages import ESTIMATORS
+from ..advantages import ESTIMATORS, POLICY_FREE_ESTIMATORS
 from ..reflectors.workers import WORKERS
 
 __all__ = ["RICOLConfig", "ADVANTAGE_ESTIMATORS"]
@@ -51,6 +51,15 @@ class RICOLConfig(TrainingArguments):
         updates_per_iteration (`int` or `None`, defaults to `None`): when set, exactly this many
             optimizer steps per iteration instead of ``epochs_per_iteration`` passes
             (micro-batches cycle through shuffled passes over the rows).
+        aggregate_iterations (`int`, defaults to `0`): DAgger's aggregation: the update also draws
+            from the saved rows of up to this many earlier iterations (``-1``: all of them), with
+            the targets they were given then, so a state labelled once (a rare action, a state only
+            an early policy reached) keeps being trained on. The optimizer steps stay those of the
+            current iteration's rows (``epochs_per_iteration`` passes' worth, or
+            ``updates_per_iteration``), their micro-batches drawn from the whole pool: an update costs
+            what it does without aggregation. Needs a target that does not depend on the policy that
+            played (``advantage_estimator="labels"`` or ``"expert"``) and ``save_trajectories``. 0:
+            the current iteration only.
         history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt
             (the package's one default, :data:`ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).
             0: the observation alone.
@@ -292,6 +301,7 @@ class RICOLConfig(TrainingArguments):
     num_envs: int = field(default=8, metadata={"help": "Environments played side by side per process."})
     epochs_per_iteration: int = field(default=1, metadata={"help": "Passes over all of an iteration's rows."})
     updates_per_iteration: int | None = field(default=None, metadata={"help": "Fixed optimizer steps per iteration (None: epochs over all rows)."})
+    aggregate_iterations: int = field(default=0, metadata={"help": "Earlier iterations whose saved rows the update also draws from (-1: all; needs advantage_estimator labels or expert)."})
     history_window: int = field(default=DEFAULT_HISTORY_WINDOW, metadata={"help": "Past (observation, action) pairs in the prompt."})
     rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
@@ -397,6 +407,10 @@ class RICOLConfig(TrainingArguments):
             check(isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}")
         check(self.updates_per_iteration is None or (isinstance(self.updates_per_iteration, int) and self.updates_per_iteration >= 1),
               f"updates_per_iteration must be None or an integer >= 1, got {self.updates_per_iteration!r}")
+        check(isinstance(self.aggregate_iterations, int) and not isinstance(self.aggregate_iterations, bool)
+              and self.aggregate_iterations >= -1,
+              f"aggregate_iterations must be an integer >= -1 (-1: every earlier iteration, 0: none), "
+              f"got {self.aggregate_iterations!r}")
         check(self.synced_forwards in (None, True, False),
               f"synced_forwards must be True, False or None (on under FSDP or ZeRO-3), got {self.synced_forwards!r}")
         check(isinstance(self.score_memo_size, int) and self.score_memo_size >= 0,
@@ -479,6 +493,15 @@ class RICOLConfig(TrainingArguments):
             errors.append(
                 f"advantage_estimator='gigpo' plays each reset seed group_size={self.group_size} times: "
                 f"episodes_per_iteration={self.episodes_per_iteration} must be a multiple of it")
+        if isinstance(self.aggregate_iterations, int) and self.aggregate_iterations != 0:
+            if self.advantage_estimator not in POLICY_FREE_ESTIMATORS:
+                errors.append(f"aggregate_iterations={self.aggregate_iterations} trains again on earlier iterations' "
+                              f"targets, which stay right only when they do not depend on the policy that played; "
+                              f"advantage_estimator={self.advantage_estimator!r} does: use advantage_estimator='labels' "
+                              "or 'expert', or set aggregate_iterations=0")
+            if not self.save_trajectories:
+                errors.append(f"aggregate_iterations={self.aggregate_iterations} reads earlier iterations' rows from "
+                              "output_dir/trajectories: set save_trajectories=True")
         if self.icl_scorer == "reference" and self.loss_type != "target":
             errors.append("icl_scorer='reference' tilts pi_k over the action set: use loss_type='target'")
         if _number(self.base_anchor) and self.base_anchor > 0 and (

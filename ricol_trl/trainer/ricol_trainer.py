@@ -8,9 +8,9 @@ One iteration k:
    which reads top to bottom;
 3. save the iteration's rows (atomically) under ``output_dir/trajectories``;
 
-then the loss (:mod:`ricol_trl.losses`) trains on the iteration's rows --
-``epochs_per_iteration`` passes over all of them, or a fixed ``updates_per_iteration`` optimizer
-steps -- through the Trainer's own loop: its optimizer, scheduler, gradient accumulation, mixed
+then the loss (:mod:`ricol_trl.losses`) trains on the iteration's rows -- ``epochs_per_iteration``
+passes over all of them, or a fixed ``updates_per_iteration`` optimizer steps; with
+``aggregate_iterations``, as many steps drawn from them and earlier iterations' saved rows -- through the Trainer's own loop: its optimizer, scheduler, gradient accumulation, mixed
 precision, logging, callbacks and checkpoints. The Trainer's dataloader only paces the loop (it
 yields micro-batch numbers); the rows come from the current iteration's buffer. Each iteration
 records how many optimizer steps it takes (``update_steps`` in its saved ``metrics.json``), so
@@ -274,6 +274,7 @@ class RICOLTrainer(Trainer):
                                                  max_entries=self.REFLECTION_CACHE_ENTRIES) if reflector is not None else None
         self._agreement_data: datasets.Dataset | None = None
         self._fit_rows: list[dict] = []   # a few trained rows, to measure KL(pi* || pi_theta) after the update
+        self._earlier_rows: dict[int, list[dict]] = {}   # each iteration's update rows (aggregate_iterations)
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
         self.memory_release = _ReleaseFreedMemory(args.release_memory)
         self._checkpoint_seal = _CheckpointSeal(self)   # after DefaultFlowCallback, which decides the saves
@@ -377,15 +378,24 @@ class RICOLTrainer(Trainer):
             data, times, counts, self._teacher = built.rows, built.times, built.counts, built.teacher
             times.update(diagnostics.memo_metrics(self.score_memo, memo_before))
             self.memory_release.release()   # what the rollout and the scoring freed, before the update
-        self._buffer = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
-        self._fit_rows = diagnostics.fit_sample(self._buffer, data, self.args.loss_type)
+        current = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
+        self._fit_rows = diagnostics.fit_sample(current, data, self.args.loss_type)
+        aggregated = schedule.aggregated_iterations(self.args.aggregate_iterations, iteration)
+        earlier = [row for j in aggregated for row in self._rows_of(j)]
+        if self.args.aggregate_iterations:   # kept for the next iterations; those past the window dropped
+            self._earlier_rows = {j: self._earlier_rows[j] for j in aggregated if j in self._earlier_rows}
+            self._earlier_rows[iteration] = current
+        self._buffer = current + earlier
         if record is None:
-            # every rank takes as many steps as the one with most rows
-            steps = int(self._reduce(torch.tensor(schedule.steps_for(len(self._buffer), self.args)), "max"))
+            # every rank takes as many steps as the one with most rows; the current rows set the
+            # count, aggregated or not (an update costs the same)
+            steps = int(self._reduce(torch.tensor(schedule.steps_for(len(current), self.args)), "max"))
             record = diagnostics.iteration_record(
-                iteration, steps, len(self._buffer), self._metrics(data, counts),
+                iteration, steps, len(current), self._metrics(data, counts),
                 diagnostics.kl_to_base(self.scorer, data, self._reduce, forwards=self.synced.phase), times, agreement,
                 self._fit_rows)
+            if self.args.aggregate_iterations:
+                record["aggregated_rows"] = len(earlier)
             if self.args.save_trajectories:
                 self._save_iteration(iteration, data, record)
                 if self._teacher is not None:   # from now on read from disk, paged in as used
@@ -395,10 +405,24 @@ class RICOLTrainer(Trainer):
         self._iteration_start = start_step
         self._iteration_end, self._micro_batches, self._cursor = schedule.plan_iteration(
             self.args, iteration, len(self._buffer), start_step,
-            record.get("update_steps", schedule.steps_for(len(self._buffer), self.args)), self.state.global_step)
+            record.get("update_steps", schedule.steps_for(len(current), self.args)), self.state.global_step)
         self._iteration_started = time.perf_counter()
         self._eval_seconds = 0.0
         self.log({k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+
+    def _rows_of(self, iteration: int) -> list[dict]:
+        """The update's rows of an earlier iteration (``aggregate_iterations``): kept in memory
+        once built, else read back from its saved rows (a resumed run); none, with a warning, when
+        they are not on disk."""
+        if iteration not in self._earlier_rows:
+            loaded = storage.load_iteration(self._iteration_path(iteration))
+            if loaded is None:
+                warnings.warn(f"aggregate_iterations: iteration {iteration}'s rows are not saved under "
+                              f"{self._iteration_path(iteration)}; the update goes on without them")
+                return []
+            self._earlier_rows[iteration] = update.training_rows(loaded[0], self.processing_class,
+                                                                 self.scorer.completion_ids, self.args.loss_type)
+        return self._earlier_rows[iteration]
 
     def _finish_iteration(self) -> None:
         """Record the optimisation time of the iteration that just ended, and how close the

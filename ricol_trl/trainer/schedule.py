@@ -16,7 +16,7 @@ from typing import Any, Callable
 import torch
 
 __all__ = ["PacingDataset", "collate_pacing", "pacing_datasets", "process_share", "env_specs", "steps_for",
-           "max_steps_bound", "process_seeds", "training_seeds", "plan_micro_batches", "plan_iteration", "iteration_at",
+           "max_steps_bound", "process_seeds", "training_seeds", "plan_micro_batches", "plan_iteration", "aggregated_iterations", "iteration_at",
            "iteration_end_steps"]
 
 
@@ -136,6 +136,13 @@ def plan_iteration(args, iteration: int, rows: int, start_step: int, update_step
     micro_batches = plan_micro_batches(rows, args.per_device_train_batch_size,
                                        update_steps * args.gradient_accumulation_steps, args.seed + iteration)
     return start_step + update_steps, micro_batches, (global_step - start_step) * args.gradient_accumulation_steps
+
+
+def aggregated_iterations(count: int, iteration: int) -> list[int]:
+    """The earlier iterations whose rows iteration ``iteration``'s update also draws from, newest
+    first: the ``count`` before it (``RICOLConfig.aggregate_iterations``; -1: all, 0: none)."""
+    first = 0 if count == -1 else max(iteration - count, 0)
+    return list(range(iteration - 1, first - 1, -1))
 
 
 def iteration_at(step: int, update_steps: Callable[[int], int | None]) -> tuple[int, int]:
