@@ -10,8 +10,9 @@ One iteration k:
 
 then the loss (:mod:`ricol_trl.losses`) trains on the iteration's rows -- ``epochs_per_iteration``
 passes over all of them, or a fixed ``updates_per_iteration`` optimizer steps; with
-``aggregate_iterations``, as many steps drawn from them and earlier iterations' saved rows -- through the Trainer's own loop: its optimizer, scheduler, gradient accumulation, mixed
-precision, logging, callbacks and checkpoints. The Trainer's dataloader only paces the loop (it
+``aggregate_iterations``, as many steps drawn from them and earlier iterations' saved rows --
+through the Trainer's own loop: its optimizer, scheduler, gradient accumulation, mixed precision,
+logging, callbacks and checkpoints. The Trainer's dataloader only paces the loop (it
 yields micro-batch numbers); the rows come from the current iteration's buffer. Each iteration
 records how many optimizer steps it takes (``update_steps`` in its saved ``metrics.json``), so
 ``global_step`` determines the iteration and the position inside it, which is what makes
