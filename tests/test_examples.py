@@ -84,6 +84,14 @@ def test_each_task_recipe_runs_as_written(task, tmp_path, capsys):
     assert summary["iterations"][0]["rows"] > 0
 
 
+def test_the_aggregation_recipe_runs_as_written(tmp_path, capsys):
+    path = ROOT / "examples" / "train_babyai_pick_up_seq_go_to_aggregate.yaml"
+    values = train_config_values(path)
+    assert values["aggregate_iterations"] == -1 and values["advantage_estimator"] == "labels"
+    summary = run_example_shrunk(path, tmp_path / "run", capsys, max_episode_steps=4)
+    assert summary["iterations"][0]["rows"] > 0 and summary["iterations"][0]["aggregated_rows"] == 0
+
+
 @pytest.mark.parametrize("path", [p for p in TRAIN_EXAMPLES if p.stem.startswith("train_babaisai_")], ids=lambda p: p.stem)
 def test_each_babaisai_recipe_runs_as_written(path, tmp_path, capsys):
     summary = run_example_shrunk(path, tmp_path / "run", capsys, max_episode_steps=4)
