@@ -919,6 +919,18 @@ def test_resume_with_aggregation_reads_the_earlier_rows_back_and_ends_where_the_
     assert same_adapters(reference, second)
 
 
+def test_aggregated_rows_of_an_unsaved_iteration_are_left_out_with_a_warning():
+    from ricol_trl.trainer.update import AggregatedRows
+
+    saved = {0: datasets.Dataset.from_dict({"x": [1, 2]})}
+    pool = AggregatedRows(-1, saved.get, lambda data: [{"x": x} for x in data["x"]])
+    assert pool.earlier(0, [{"x": 0}]) == []
+    pool.kept.clear()   # a resumed run: nothing in memory, iteration 0 on disk, iteration 1 lost
+    with pytest.warns(UserWarning, match="iteration 1's rows are not saved"):
+        assert pool.earlier(2, [{"x": 9}]) == [{"x": 1}, {"x": 2}]
+    assert AggregatedRows(0, saved.get, list).earlier(3, [{"x": 3}]) == []
+
+
 def test_aggregation_refuses_targets_of_the_policy_that_played_and_unsaved_rows_naming_the_fix(tmp_path):
     with pytest.raises(ValueError, match="use advantage_estimator='labels' or 'expert', or set aggregate_iterations=0"):
         config(tmp_path, aggregate_iterations=2)   # "ricl": pi* = pi_k exp(A / beta)

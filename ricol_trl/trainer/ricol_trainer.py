@@ -179,6 +179,22 @@ class _CheckpointSeal(TrainerCallback):
         self.phase = "idle"
 
 
+def _play_episodes(args: RICOLConfig, scorer, envs, seeds: list[int], greedy: bool, prefix: str, seed: int,
+                  max_episode_steps: int | None) -> Rollout:
+    """One episode per reset seed of ``seeds`` on ``envs``, acted by ``scorer`` (sampled, with
+    ``seed``, or greedy: the evaluations, which stop on a repeated state and may escape loops), as
+    ``args`` sets the environments, prompts and failures; episode ids start with ``prefix``."""
+    from .. import prompts, rollout
+    if not seeds:
+        return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
+    settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy, loop_escape=greedy and args.eval_loop_escape,
+                                       max_episode_steps=max_episode_steps, max_env_failures=args.max_env_failures,
+                                       episode_id_prefix=prefix, progress=not args.disable_tqdm)
+    return run_rollouts(ScoringPolicy(scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=args.num_envs,
+                        seeds=seeds, env_kwargs=args.env_kwargs, prompter=prompts.WindowedPrompter(args.history_window),
+                        settings=settings)
+
+
 class RICOLTrainer(Trainer):
     """Train an LLM agent with RICOL (Chen et al., NeurIPS 2025) on LoRA adapters.
 
@@ -275,7 +291,9 @@ class RICOLTrainer(Trainer):
                                                  max_entries=self.REFLECTION_CACHE_ENTRIES) if reflector is not None else None
         self._agreement_data: datasets.Dataset | None = None
         self._fit_rows: list[dict] = []   # a few trained rows, to measure KL(pi* || pi_theta) after the update
-        self._earlier_rows: dict[int, list[dict]] = {}   # each iteration's update rows (aggregate_iterations)
+        self._earlier_rows = update.AggregatedRows(   # aggregate_iterations: earlier iterations' rows
+            args.aggregate_iterations, lambda j: storage.saved_rows(self._iteration_path(j)),
+            lambda data: update.training_rows(data, processing_class, self.scorer.completion_ids, args.loss_type))
         self._teacher: list[torch.Tensor] | None = None   # self-distillation teacher per row (full/top-k modes)
         self.memory_release = _ReleaseFreedMemory(args.release_memory)
         self._checkpoint_seal = _CheckpointSeal(self)   # after DefaultFlowCallback, which decides the saves
@@ -297,18 +315,8 @@ class RICOLTrainer(Trainer):
 
     def _rollout(self, envs, seeds: list[int], greedy: bool, prefix: str, seed: int,
                  max_episode_steps: int | None) -> Rollout:
-        from .. import prompts, rollout
         with self.synced.phase():   # a process with no seeds still joins the others' forwards
-            if not seeds:
-                return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
-            settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy,
-                                               loop_escape=greedy and self.args.eval_loop_escape,   # greedy: the evaluations
-                                               max_episode_steps=max_episode_steps,
-                                               max_env_failures=self.args.max_env_failures, episode_id_prefix=prefix,
-                                               progress=not self.args.disable_tqdm)
-            return run_rollouts(ScoringPolicy(self.scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=self.args.num_envs,
-                                seeds=seeds, env_kwargs=self.args.env_kwargs,
-                                prompter=prompts.WindowedPrompter(self.args.history_window), settings=settings)
+            return _play_episodes(self.args, self.scorer, envs, seeds, greedy, prefix, seed, max_episode_steps)
 
     def _build_iteration(self, iteration: int) -> Iteration:
         """Collect this process's rows of iteration ``iteration`` (its rollouts, or its share of
@@ -381,15 +389,10 @@ class RICOLTrainer(Trainer):
             self.memory_release.release()   # what the rollout and the scoring freed, before the update
         current = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(current, data, self.args.loss_type)
-        aggregated = schedule.aggregated_iterations(self.args.aggregate_iterations, iteration)
-        earlier = [row for j in aggregated for row in self._rows_of(j)]
-        if self.args.aggregate_iterations:   # kept for the next iterations; those past the window dropped
-            self._earlier_rows = {j: self._earlier_rows[j] for j in aggregated if j in self._earlier_rows}
-            self._earlier_rows[iteration] = current
+        earlier = self._earlier_rows.earlier(iteration, current)
         self._buffer = current + earlier
         if record is None:
-            # every rank takes as many steps as the one with most rows; the current rows set the
-            # count, aggregated or not (an update costs the same)
+            # every rank takes as many steps as the one with most rows; its own rows set the count
             steps = int(self._reduce(torch.tensor(schedule.steps_for(len(current), self.args)), "max"))
             record = diagnostics.iteration_record(
                 iteration, steps, len(current), self._metrics(data, counts),
@@ -410,20 +413,6 @@ class RICOLTrainer(Trainer):
         self._iteration_started = time.perf_counter()
         self._eval_seconds = 0.0
         self.log({k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
-
-    def _rows_of(self, iteration: int) -> list[dict]:
-        """The update's rows of an earlier iteration (``aggregate_iterations``): kept in memory
-        once built, else read back from its saved rows (a resumed run); none, with a warning, when
-        they are not on disk."""
-        if iteration not in self._earlier_rows:
-            loaded = storage.load_iteration(self._iteration_path(iteration))
-            if loaded is None:
-                warnings.warn(f"aggregate_iterations: iteration {iteration}'s rows are not saved under "
-                              f"{self._iteration_path(iteration)}; the update goes on without them")
-                return []
-            self._earlier_rows[iteration] = update.training_rows(loaded[0], self.processing_class,
-                                                                 self.scorer.completion_ids, self.args.loss_type)
-        return self._earlier_rows[iteration]
 
     def _finish_iteration(self) -> None:
         """Record the optimisation time of the iteration that just ended, and how close the

@@ -38,7 +38,8 @@ from ..scoring import ScoreMemo
 
 __all__ = [
     "TEACHER_FILE", "TRAINER_STATE", "CHECKPOINT_MANIFEST", "HUB_IGNORE_PATTERNS", "iteration_path", "save_iteration",
-    "load_iteration", "rewrite_metrics", "saved_update_steps", "finish_metrics", "move_aside", "score_memo_path",
+    "load_iteration", "saved_rows", "rewrite_metrics", "saved_update_steps", "finish_metrics", "move_aside",
+    "score_memo_path",
     "load_score_memo", "reflections_path", "complete_checkpoint", "sync_rng_state", "seal_checkpoint",
     "last_complete_checkpoint", "resolve_resume", "check_writable", "free_disk_bytes", "folder_bytes",
     "free_space_problem", "check_free_space", "disk_failure", "checkpoint_failure", "iteration_records",
@@ -114,6 +115,11 @@ def load_iteration(path: Path) -> tuple[datasets.Dataset, dict, list[torch.Tenso
         return None
     teacher = load_teacher(path / TEACHER_FILE) if (path / TEACHER_FILE).exists() else None
     return datasets.load_from_disk(str(path / "rows")), json.loads((path / "metrics.json").read_text()), teacher
+
+
+def saved_rows(path: Path) -> datasets.Dataset | None:
+    """A saved iteration folder's rows (memory-mapped), or ``None`` when it was not saved."""
+    return datasets.load_from_disk(str(path / "rows")) if (path / "metrics.json").exists() else None
 
 
 def rewrite_metrics(path: Path, record: dict, durable: bool) -> None:

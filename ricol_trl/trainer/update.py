@@ -33,8 +33,9 @@ from ..losses import (
 )
 from ..scoring import encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN
+from .schedule import aggregated_iterations
 
-__all__ = ["training_rows", "check_training_rows", "micro_batch_loss", "trains_in_chunks", "chunked_target_backward"]
+__all__ = ["training_rows", "AggregatedRows", "check_training_rows", "micro_batch_loss", "trains_in_chunks", "chunked_target_backward"]
 
 
 def _finite(values: list[float]) -> list[float]:
@@ -75,6 +76,39 @@ def training_rows(data: datasets.Dataset, tokenizer, completion_ids: Callable[[s
                 row.update(teacher=_finite(teacher[r]), old_logp=_finite(acted[r]), row=r)
             rows.append(row)
     return rows
+
+
+class AggregatedRows:
+    """``RICOLConfig.aggregate_iterations`` (DAgger's aggregation): the update rows of the earlier
+    iterations an iteration's update also draws from. Each iteration's rows are kept in memory
+    while they are in the window of ``count`` iterations (-1: all), and read back from their saved
+    rows (``saved_rows(iteration)``: a ``datasets.Dataset``, or ``None`` when not saved), made into
+    update rows by ``to_rows``, where they are not (a resumed run)."""
+
+    def __init__(self, count: int, saved_rows: Callable[[int], datasets.Dataset | None],
+                 to_rows: Callable[[datasets.Dataset], list[dict]]):
+        self.count, self.saved_rows, self.to_rows = count, saved_rows, to_rows
+        self.kept: dict[int, list[dict]] = {}
+
+    def earlier(self, iteration: int, current: list[dict]) -> list[dict]:
+        """The rows of the earlier iterations in ``iteration``'s window, newest first (none with a
+        count of 0); ``current``, iteration ``iteration``'s own, is kept for the iterations after it."""
+        window = aggregated_iterations(self.count, iteration)
+        rows = [row for j in window for row in self._rows_of(j)]
+        if self.count:   # those past the window are dropped
+            self.kept = {j: self.kept[j] for j in window if j in self.kept}
+            self.kept[iteration] = current
+        return rows
+
+    def _rows_of(self, iteration: int) -> list[dict]:
+        if iteration not in self.kept:
+            data = self.saved_rows(iteration)
+            if data is None:
+                warnings.warn(f"aggregate_iterations: iteration {iteration}'s rows are not saved; the update goes "
+                              "on without them")
+                return []
+            self.kept[iteration] = self.to_rows(data)
+        return self.kept[iteration]
 
 
 def check_training_rows(iteration: int, steps: int, rows: int) -> None:
