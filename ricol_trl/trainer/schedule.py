@@ -16,8 +16,8 @@ from typing import Any, Callable
 import torch
 
 __all__ = ["PacingDataset", "collate_pacing", "pacing_datasets", "process_share", "env_specs", "steps_for",
-           "max_steps_bound", "process_seeds", "training_seeds", "plan_micro_batches", "plan_iteration", "aggregated_iterations", "iteration_at",
-           "iteration_end_steps"]
+           "max_steps_bound", "process_seeds", "training_seeds", "plan_micro_batches", "plan_iteration",
+           "aggregated_iterations", "iteration_at", "iteration_end_steps"]
 
 
 class PacingDataset(torch.utils.data.Dataset):

@@ -111,10 +111,11 @@ def save_iteration(final: Path, data: datasets.Dataset, record: dict, teacher: l
 def load_iteration(path: Path) -> tuple[datasets.Dataset, dict, list[torch.Tensor] | None] | None:
     """A saved iteration folder's rows, metrics and teacher (memory-mapped; ``None`` without
     one), or ``None`` when it was not saved (no ``metrics.json``)."""
-    if not (path / "metrics.json").exists():
+    rows = saved_rows(path)
+    if rows is None:
         return None
     teacher = load_teacher(path / TEACHER_FILE) if (path / TEACHER_FILE).exists() else None
-    return datasets.load_from_disk(str(path / "rows")), json.loads((path / "metrics.json").read_text()), teacher
+    return rows, json.loads((path / "metrics.json").read_text()), teacher
 
 
 def saved_rows(path: Path) -> datasets.Dataset | None:

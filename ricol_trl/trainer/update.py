@@ -35,7 +35,8 @@ from ..scoring import encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN
 from .schedule import aggregated_iterations
 
-__all__ = ["training_rows", "AggregatedRows", "check_training_rows", "micro_batch_loss", "trains_in_chunks", "chunked_target_backward"]
+__all__ = ["training_rows", "AggregatedRows", "check_training_rows", "micro_batch_loss", "trains_in_chunks",
+           "chunked_target_backward"]
 
 
 def _finite(values: list[float]) -> list[float]:
