@@ -941,6 +941,50 @@ def test_aggregation_refuses_targets_of_the_policy_that_played_and_unsaved_rows_
     config(tmp_path, advantage_estimator="expert", aggregate_iterations=-1)   # accepted
 
 
+# ---------------------------------------------------------------------------------- rare-label weighting
+def test_label_balance_gives_every_named_action_the_same_total_weight_and_keeps_the_loss_size():
+    from ricol_trl.trainer.update import balance_labels
+
+    actions = [[1], [2, 3], [4]]   # three actions by their tokens: "forward", "pick up", "drop"
+    rows = ([{"action_ids": actions, "weights": [1.0, 0.0, 0.0]}] * 6 + [{"action_ids": actions, "weights": [0.0, 1.0, 0.0]}] * 2
+            + [{"action_ids": actions, "weights": [0.0, 0.0, 0.0]}])   # a non-finite row: weight 0, stays 0
+    balanced = balance_labels(rows, 1.0)
+    totals = [sum(r["weights"][k] for r in balanced) for k in range(3)]
+    assert totals[0] == pytest.approx(totals[1]) and totals[2] == 0.0
+    assert sum(sum(r["weights"]) for r in balanced) / len(balanced) == pytest.approx(1.0)   # the loss keeps its size
+    assert rows[0]["weights"] == [1.0, 0.0, 0.0]   # the pool's rows are copied, not changed
+    # half the exponent: the rare label is raised less, by sqrt(6 / 2) per row instead of 6 / 2
+    half = balance_labels(rows, 0.5)
+    assert half[6]["weights"][1] / half[0]["weights"][0] == pytest.approx(3 ** 0.5)
+    # a row that names two actions weighs the mean of their scales
+    mixed = balance_labels(rows + [{"action_ids": actions, "weights": [0.5, 0.5, 0.0]}], 1.0)
+    assert sum(mixed[-1]["weights"]) == pytest.approx((mixed[0]["weights"][0] + mixed[6]["weights"][1]) / 2)
+    assert balance_labels(rows, 0.0) is rows and balance_labels([], 1.0) == []
+
+
+def test_label_balance_reweights_the_updates_rows_and_changes_what_is_learned(tmp_path):
+    def run(name, power):
+        trainer = trainer_for(tmp_path / name, advantage_estimator="labels", label_balance=power, num_iterations=1,
+                              episodes_per_iteration=4, num_envs=4)
+        trainer.train()
+        return trainer
+
+    plain, balanced = run("plain", 0.0), run("balanced", 1.0)
+    assert [r["prompt_ids"] for r in plain._buffer] == [r["prompt_ids"] for r in balanced._buffer]
+    sizes = [sum(r["weights"]) for r in balanced._buffer]
+    assert sum(sizes) / len(sizes) == pytest.approx(1.0) and max(sizes) > 1.0 > min(sizes)   # rows now differ
+    assert all(sum(r["weights"]) == pytest.approx(1.0) for r in plain._buffer)
+    assert not same_adapters(plain, balanced)
+
+
+def test_label_balance_refuses_a_target_that_names_no_action_and_a_negative_exponent(tmp_path):
+    with pytest.raises(ValueError, match="use advantage_estimator='labels' or 'expert', or set label_balance=0"):
+        config(tmp_path, label_balance=1.0)   # "ricl": pi* spreads over every action
+    with pytest.raises(ValueError, match="label_balance must be a number >= 0"):
+        config(tmp_path, advantage_estimator="labels", label_balance=-1)
+    config(tmp_path, advantage_estimator="expert", label_balance=0.5)   # accepted
+
+
 # ---------------------------------------------------------------------------------- held-out agreement
 def test_held_out_agreement_is_measured_on_fixed_unseen_states(tmp_path):
     trainer = trainer_for(tmp_path, agreement_states=10, num_iterations=2)

@@ -60,6 +60,14 @@ class RICOLConfig(TrainingArguments):
             what it does without aggregation. Needs a target that does not depend on the policy that
             played (``advantage_estimator="labels"`` or ``"expert"``) and ``save_trajectories``. 0:
             the current iteration only.
+        label_balance (`float`, defaults to `0.0`): weighs each row of the update's pool (the
+            current iteration's rows and the aggregated ones) by the rarity of the actions its
+            target names: an action's mass is its target probability summed over the pool, a row's
+            weight sum_a pi*(a|x) mass(a)^-label_balance, normalised to a mean of 1 over the pool
+            (:func:`ricol_trl.trainer.update.balance_labels`). 0: every row weighs 1; 1: each named
+            action weighs as much in total as any other (class-balanced distillation, e.g. "drop",
+            named at 2 % of putnext's steps, as much as "go forward"). Needs
+            ``advantage_estimator="labels"`` or ``"expert"`` (a target that names actions).
         history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt
             (the package's one default, :data:`ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).
             0: the observation alone.
@@ -302,6 +310,7 @@ class RICOLConfig(TrainingArguments):
     epochs_per_iteration: int = field(default=1, metadata={"help": "Passes over all of an iteration's rows."})
     updates_per_iteration: int | None = field(default=None, metadata={"help": "Fixed optimizer steps per iteration (None: epochs over all rows)."})
     aggregate_iterations: int = field(default=0, metadata={"help": "Earlier iterations whose saved rows the update also draws from (-1: all; needs advantage_estimator labels or expert)."})
+    label_balance: float = field(default=0.0, metadata={"help": "Exponent p of the rare-label weighting: a row weighs sum_a pi*(a) mass(a)^-p over the update's pool (0: off, 1: class-balanced; needs advantage_estimator labels or expert)."})
     history_window: int = field(default=DEFAULT_HISTORY_WINDOW, metadata={"help": "Past (observation, action) pairs in the prompt."})
     rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
@@ -433,6 +442,8 @@ class RICOLConfig(TrainingArguments):
               f"reflector_timeout must be None or > 0 seconds, got {self.reflector_timeout!r}")
         check(_number(self.min_free_disk_mb) and self.min_free_disk_mb >= 0,
               f"min_free_disk_mb must be >= 0, got {self.min_free_disk_mb!r}")
+        check(_number(self.label_balance) and 0 <= self.label_balance < float("inf"),
+              f"label_balance must be a number >= 0 (0: every row weighs 1), got {self.label_balance!r}")
         check(_number(self.beta) and self.beta > 0, f"beta must be > 0, got {self.beta!r}")
         check(_number(self.alpha) and self.alpha >= 0, f"alpha must be >= 0, got {self.alpha!r}")
         check(_number(self.base_anchor) and 0 <= self.base_anchor <= 1,
@@ -502,6 +513,10 @@ class RICOLConfig(TrainingArguments):
             if not self.save_trajectories:
                 errors.append(f"aggregate_iterations={self.aggregate_iterations} reads earlier iterations' rows from "
                               "output_dir/trajectories: set save_trajectories=True")
+        if _number(self.label_balance) and self.label_balance > 0 and self.advantage_estimator not in POLICY_FREE_ESTIMATORS:
+            errors.append(f"label_balance={self.label_balance} weighs rows by the actions their target names; "
+                          f"advantage_estimator={self.advantage_estimator!r} names none: use advantage_estimator="
+                          "'labels' or 'expert', or set label_balance=0")
         if self.icl_scorer == "reference" and self.loss_type != "target":
             errors.append("icl_scorer='reference' tilts pi_k over the action set: use loss_type='target'")
         if _number(self.base_anchor) and self.base_anchor > 0 and (

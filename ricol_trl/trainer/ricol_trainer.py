@@ -390,7 +390,7 @@ class RICOLTrainer(Trainer):
         current = update.training_rows(data, self.processing_class, self.scorer.completion_ids, self.args.loss_type)
         self._fit_rows = diagnostics.fit_sample(current, data, self.args.loss_type)
         earlier = self._earlier_rows.earlier(iteration, current)
-        self._buffer = current + earlier
+        self._buffer = update.balance_labels(current + earlier, self.args.label_balance)
         if record is None:
             # every rank takes as many steps as the one with most rows; its own rows set the count
             steps = int(self._reduce(torch.tensor(schedule.steps_for(len(current), self.args)), "max"))

@@ -35,7 +35,7 @@ from ..scoring import encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN
 from .schedule import aggregated_iterations
 
-__all__ = ["training_rows", "AggregatedRows", "check_training_rows", "micro_batch_loss", "trains_in_chunks",
+__all__ = ["training_rows", "AggregatedRows", "balance_labels", "check_training_rows", "micro_batch_loss", "trains_in_chunks",
            "chunked_target_backward"]
 
 
@@ -110,6 +110,32 @@ class AggregatedRows:
                 return []
             self.kept[iteration] = self.to_rows(data)
         return self.kept[iteration]
+
+
+def balance_labels(rows: list[dict], power: float) -> list[dict]:
+    """``RICOLConfig.label_balance``: the update's pool of ``loss_type="target"`` ``rows`` with each
+    row's target pi* scaled by the rarity of the actions it names, so that a rare label is not
+    drowned by the common ones.
+
+    An action's mass is its target probability summed over the pool (actions are told apart by
+    their tokens, so "drop" is one label whatever state names it); a row's scale is
+    ``sum_a pi*(a|x) mass(a)^-power``, divided by the pool's mean scale so that the loss keeps its
+    size. With one-hot targets and ``power=1``, each label's rows weigh ``N / (L * n_label)`` in all
+    (``N`` rows, ``L`` labels named): every label weighs the same in total. The loss is linear in
+    pi*, so a scaled target is a weighted row. ``power=0`` returns ``rows`` as given; the rows are
+    copied, never changed in place (the earlier iterations' rows are kept for later pools)."""
+    if not power or not rows:
+        return rows
+    mass: dict[tuple[int, ...], float] = {}
+    for row in rows:
+        for ids, p in zip(row["action_ids"], row["weights"]):
+            mass[tuple(ids)] = mass.get(tuple(ids), 0.0) + p
+    scales = [sum(p * mass[tuple(ids)] ** -power for ids, p in zip(row["action_ids"], row["weights"]) if p > 0)
+              for row in rows]
+    mean = sum(scales) / len(scales)
+    if mean <= 0:   # no row names an action: nothing to balance
+        return rows
+    return [{**row, "weights": [p * scale / mean for p in row["weights"]]} for row, scale in zip(rows, scales)]
 
 
 def check_training_rows(iteration: int, steps: int, rows: int) -> None:
