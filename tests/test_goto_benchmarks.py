@@ -322,6 +322,41 @@ def test_target_label_mass_counts_the_labels_of_steps_after_three_left_turns():
     assert bench.labels_after_left_turns(datasets.Dataset.from_list(rows), turns=1)["steps"] == 6
 
 
+def test_greedy_episodes_counts_where_babaisai_and_carrying_episodes_stopped(tmp_path):
+    import datasets
+
+    bench = load_benchmark("signal/greedy_episodes")
+    level = "Active rules:\nball is win\nbaba is you\n\nObjects on the map:\nrule `ball` 2 steps up\n"
+
+    def steps(episode, mission, observations, actions, success, carried=()):
+        return [{"episode_id": episode, "step": t, "mission": mission, "observation": o,
+                 "next_observation": ("You carry a red ball\n" if t in carried else "") + o, "action": a,
+                 "episode_success": success} for t, (o, a) in enumerate(zip(observations, actions))]
+
+    baba = (steps("a", "win the level", [level + "ball 1 step up", level + "ball 1 step up"], ["up", "down"], False)
+            + steps("b", "win the level", [level + "ball 2 steps down"], ["down"], True)
+            + steps("c", "win the level", [level + "ball 1 step to the left"] * 3, ["left", "up", "left"], False))
+    report = bench.census(datasets.Dataset.from_list(baba[::-1]))   # rows out of order
+    assert report["by_win_object_side"] == {"above": {"episodes": 1, "success": 0, "first up": 1},
+                                            "below": {"episodes": 1, "success": 1, "first down": 1},
+                                            "same row": {"episodes": 1, "success": 0, "first left": 1}}
+    # "a" ends by undoing its move (up, down); "c" does not
+    assert (report["success"], report["failures"], report["failures_ending_in_a_two_cycle"]) == (1, 2, 1)
+    mission = "put the red ball next to the green key"
+    carry = (steps("p", mission, ["a wall"] * 3, ["pick up", "go forward", "drop"], True, carried=(0, 1))
+             + steps("q", mission, ["a wall"] * 2, ["turn left", "turn left"], False)
+             + steps("r", "put the blue box next to the red ball", ["a wall"], ["pick up"], False, carried=(0,)))
+    assert bench.census(datasets.Dataset.from_list(carry)) == {
+        "episodes": 3, "carried the mission's object": 1, "carried anything": 2, "pressed drop": 1, "success": 1}
+    # the command line: a missing evaluation names the seed; a report lists each seed's census
+    runs = tmp_path / "fp32"
+    datasets.Dataset.from_list(carry).save_to_disk(str(runs / "seed0" / "eval_test_fp32" / "trajectories"))
+    assert bench.main(["--runs", str(runs), "--seeds", "0", "--output", str(tmp_path / "out.json")]) == 0
+    assert json.loads((tmp_path / "out.json").read_text())["seeds"]["0"]["pressed drop"] == 1
+    with pytest.raises(SystemExit):
+        bench.main(["--runs", str(runs), "--seeds", "0,1"])
+
+
 def test_fresh_block_merges_an_earlier_reports_seeds_only_when_it_describes_the_same_runs(tmp_path):
     bench = load_benchmark("learning/fresh_block")
     flags = ["--train-arg=--advantage_estimator", "--train-arg=labels"]
