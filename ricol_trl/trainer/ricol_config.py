@@ -65,8 +65,7 @@ class RICOLConfig(TrainingArguments):
             target names: an action's mass is its target probability summed over the pool, a row's
             weight sum_a pi*(a|x) mass(a)^-label_balance, normalised to a mean of 1 over the pool
             (:func:`ricol_trl.trainer.update.balance_labels`). 0: every row weighs 1; 1: each named
-            action weighs as much in total as any other (class-balanced distillation, e.g. "drop",
-            named at 2 % of putnext's steps, as much as "go forward"). Needs
+            action weighs as much in total as any other (class-balanced distillation). Needs
             ``advantage_estimator="labels"`` or ``"expert"`` (a target that names actions).
         history_window (`int`, defaults to `0`): past (observation, action) pairs in the prompt
             (the package's one default, :data:`ricol_trl.prompts.DEFAULT_HISTORY_WINDOW`).

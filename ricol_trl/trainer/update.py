@@ -120,8 +120,8 @@ def balance_labels(rows: list[dict], power: float) -> list[dict]:
     An action's mass is its target probability summed over the pool (actions are told apart by
     their tokens, so "drop" is one label whatever state names it); a row's scale is
     ``sum_a pi*(a|x) mass(a)^-power``, divided by the pool's mean scale so that the loss keeps its
-    size. With one-hot targets and ``power=1``, each label's rows weigh ``N / (L * n_label)`` in all
-    (``N`` rows, ``L`` labels named): every label weighs the same in total. The loss is linear in
+    size. With one-hot targets and ``power=1``, each row of a label named ``n_label`` times weighs
+    ``N / (L * n_label)`` (``N`` rows, ``L`` labels named): every label weighs ``N / L`` in total. The loss is linear in
     pi*, so a scaled target is a weighted row. ``power=0`` returns ``rows`` as given; the rows are
     copied, never changed in place (the earlier iterations' rows are kept for later pools)."""
     if not power or not rows:
