@@ -8,9 +8,10 @@ what ``fresh_block.py`` saves), it counts per episode:
   ``not in view`` without one), the first move and the successes per side, and the failures whose
   last move undoes the one before it (an up-down or left-right 2-cycle, which ends a greedy
   episode on a repeated state);
-* BabyAI missions that carry an object (``put the X next to the Y``, ``pick up the X``): the
-  episodes in which the agent carried the mission's object (BALROG's text starts with ``You carry
-  a X`` then), pressed "drop", never carried anything, and succeeded.
+* BabyAI missions that carry an object (``put the X next to the Y``, ``pick up the X``, read by
+  the trajectory reflector's own mission and observation parsers): the episodes in which the agent
+  carried the mission's object (BALROG's text starts with ``You carry a X`` then), carried
+  anything, pressed "drop", and succeeded.
 
 Nothing is run: it reads the episodes ``fresh_block.py``'s evaluation saved.
 
@@ -27,16 +28,10 @@ import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
+from ricol_trl.reflectors.trajectory import parse_mission, parse_observation
+from ricol_trl.trajectories import episodes as episode_rows
+
 WIN_RULE = re.compile(r"^(\w+) is win$", re.M)
-CARRIED_OBJECT = re.compile(r"^(?:put the (\w+ \w+) next to|pick up (?:a|the) (\w+ \w+))")
-
-
-def episodes(rows) -> list[list[dict]]:
-    """The rows grouped by ``episode_id``, each episode in step order."""
-    grouped = defaultdict(list)
-    for row in rows:
-        grouped[row["episode_id"]].append(row)
-    return [sorted(steps, key=lambda r: r["step"]) for steps in grouped.values()]
 
 
 def win_object_side(observation: str) -> str:
@@ -81,11 +76,11 @@ def carry_census(eps: list[list[dict]]) -> dict:
     """How far the episodes of a carrying mission got: carried its object, pressed drop, won."""
     counts = Counter()
     for steps in eps:
-        match = CARRIED_OBJECT.match(steps[0]["mission"])
-        wanted = next(g for g in match.groups() if g) if match else None
-        seen = [s["next_observation"] for s in steps]
-        counts["carried the mission's object"] += wanted is not None and any(f"You carry a {wanted}" in o for o in seen)
-        counts["carried anything"] += any("You carry" in o for o in seen)
+        mission = parse_mission(steps[0]["mission"])
+        wanted = [stage.desc for stage in (mission.stages if mission else ()) if stage.role in ("pickup", "putnext")]
+        carried = [parse_observation(s["next_observation"]).carrying for s in steps]
+        counts["carried the mission's object"] += any(desc.matches(c) for desc in wanted for c in carried)
+        counts["carried anything"] += any(c is not None for c in carried)
         counts["pressed drop"] += any(s["action"] == "drop" for s in steps)
         counts["success"] += bool(steps[-1]["episode_success"])
     return {"episodes": len(eps), **dict(counts)}
@@ -93,7 +88,7 @@ def carry_census(eps: list[list[dict]]) -> dict:
 
 def census(rows) -> dict:
     """:func:`babaisai_census` or :func:`carry_census` of an evaluation's rows, by their text."""
-    eps = episodes(rows)
+    eps = [[rows[i] for i in indices] for indices in episode_rows(rows).values()]
     if not eps:
         return {"episodes": 0}
     if WIN_RULE.search(eps[0][0]["observation"]):
@@ -108,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=Path, required=True, help="a fresh_block.py condition folder (holds seed<S>/)")
     parser.add_argument("--seeds", required=True, help="comma-separated training seeds")
     parser.add_argument("--precision", default="fp32", help="the evaluation's precision (its folder eval_test_<p>)")
-    parser.add_argument("--output", type=Path, help="where to write the JSON (printed only when absent)")
+    parser.add_argument("--output", type=Path, help="where to write the JSON report (each seed's census is printed either way)")
     args = parser.parse_args(argv)
     report = {"command": "python benchmarks/signal/greedy_episodes.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "runs": str(args.runs), "seeds": {}}

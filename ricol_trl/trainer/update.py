@@ -35,8 +35,8 @@ from ..scoring import encode_prompt, token_logprobs
 from ..targets import WEIGHTS_COLUMN
 from .schedule import aggregated_iterations
 
-__all__ = ["training_rows", "AggregatedRows", "balance_labels", "check_training_rows", "micro_batch_loss", "trains_in_chunks",
-           "chunked_target_backward"]
+__all__ = ["training_rows", "AggregatedRows", "balance_labels", "check_training_rows", "micro_batch_loss",
+           "trains_in_chunks", "chunked_target_backward"]
 
 
 def _finite(values: list[float]) -> list[float]:
@@ -121,9 +121,10 @@ def balance_labels(rows: list[dict], power: float) -> list[dict]:
     their tokens, so "drop" is one label whatever state names it); a row's scale is
     ``sum_a pi*(a|x) mass(a)^-power``, divided by the pool's mean scale so that the loss keeps its
     size. With one-hot targets and ``power=1``, each row of a label named ``n_label`` times weighs
-    ``N / (L * n_label)`` (``N`` rows, ``L`` labels named): every label weighs ``N / L`` in total. The loss is linear in
-    pi*, so a scaled target is a weighted row. ``power=0`` returns ``rows`` as given; the rows are
-    copied, never changed in place (the earlier iterations' rows are kept for later pools)."""
+    ``N / (L * n_label)`` (``N`` rows, ``L`` labels named): every label weighs ``N / L`` in total.
+    The loss is linear in pi*, so a scaled target is a weighted row. ``power=0`` returns ``rows``
+    as given; the rows are copied, never changed in place (the earlier iterations' rows are kept
+    for later pools)."""
     if not power or not rows:
         return rows
     mass: dict[tuple[int, ...], float] = {}
