@@ -223,6 +223,32 @@ def test_fresh_block_trains_evaluates_in_each_precision_and_resumes(tmp_path):
     assert again["conditions"] == result["conditions"]
 
 
+def test_fresh_block_resumes_an_interrupted_training_from_its_checkpoint(tmp_path):
+    bench = load_benchmark("learning/fresh_block")
+    argv = ["--model", "tiny", "--seeds", "0", "--episodes", "2", "--conditions", "fp32", "--eval-precisions", "fp32",
+            "--workdir", str(tmp_path / "w"), "--output", str(tmp_path / "report.json")]
+    argv += [f"--train-arg={flag}" for flag in ("--num_iterations", "2", "--episodes_per_iteration", "2", "--num_envs", "2",
+                                               "--max_episode_steps", "3", "--agreement_states", "0")]
+    bench.main(argv)
+    run = tmp_path / "w/fp32/seed0"
+    checkpoints = sorted(run.glob("checkpoint-*"))
+    assert len(checkpoints) == 1   # saved every 5 steps, one kept
+    rows = sorted((run / "trajectories").iterdir())
+    assert [r.name for r in rows] == ["iteration-0000", "iteration-0001"]
+    stamps = [r.stat().st_mtime for r in rows]
+    # as if the training had been killed before it finished: no summary, no evaluation yet
+    (run / "summary.json").unlink()
+    for folder in run.glob("eval_test_*"):
+        import shutil
+
+        shutil.rmtree(folder)
+    bench.main(argv)
+    # it resumed: the saved iterations were kept, not moved aside and played again
+    assert not list(run.glob("trajectories-previous-*"))
+    assert [r.stat().st_mtime for r in sorted((run / "trajectories").iterdir())] == stamps
+    assert (run / "summary.json").exists() and (run / "eval_test_fp32/summary.json").exists()
+
+
 @pytest.mark.slow
 def test_loop_escape_evaluates_each_adapter_and_the_untrained_model_both_ways_and_resumes(tmp_path):
     fresh_block, bench = load_benchmark("learning/fresh_block"), load_benchmark("learning/loop_escape")
@@ -381,3 +407,48 @@ def test_fresh_block_merges_an_earlier_reports_seeds_only_when_it_describes_the_
     spaced = dict(earlier, command=earlier["command"].replace("--train-arg=labels", "--train-arg labels"))
     path.write_text(json.dumps(spaced))
     assert bench.main(argv)["conditions"]["fp32"]["seeds"][0]["seed"] == 2
+
+
+def test_reflector_accuracy_reads_an_llm_reflectors_answers_into_the_same_comparison(tmp_path, monkeypatch):
+    import re
+
+    from fake_openai import FakeOpenAI
+
+    from ricol_trl.reflectors import HINDSIGHT_TEMPLATE, BabyAITrajectoryReflector
+
+    bench = load_benchmark("signal/trajectory_reflector_accuracy")
+    args = ("babyai/goto", 3, 12, bench.SEED)
+    scripted = bench.measure(*args)
+    assert scripted["labelled"]["hits"] > 0 and scripted["accuracy"]["rate"] > scripted["chance_accuracy"] > 0
+    assert "pose_errors" in scripted and "answers" not in scripted
+    # a stand-in model on a real HTTP server that answers the hindsight prompt with the trajectory
+    # reflector's own labels: read back, it must score exactly what the reflector scores
+    groups = bench.play(*args)
+    labels = BabyAITrajectoryReflector().reflect(groups)
+
+    def answer(messages):
+        user = messages[-1]["content"]
+        first, last = map(int, re.search(r"For every step from (\d+) to (\d+)", user).groups())
+        for rows, reflections in zip(groups, labels):
+            if HINDSIGHT_TEMPLATE.trajectory(rows[first:]) in user:
+                return "\n".join(f"Step {k}: {reflections[k].recommended_action or 'unknown'}" for k in range(first, last + 1))
+        raise AssertionError("the prompt shows no episode of the benchmark")
+
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-test")
+    with FakeOpenAI() as server:
+        server.mode, server.respond = "model", answer
+        llm = bench.measure(*args, reflector=bench.make_llm_reflector("openai", reflector_model="stand-in", base_url=server.url))
+        assert len(server.requests) == 3   # one request per episode
+        server.respond = lambda messages: "I am not sure."
+        unsure = bench.measure(*args, reflector=bench.make_llm_reflector("openai", reflector_model="stand-in", base_url=server.url))
+    for key in ("labelled", "accuracy"):
+        assert llm[key] == scripted[key]
+    assert llm["chance_accuracy"] == scripted["chance_accuracy"]
+    assert "pose_errors" not in llm and llm["answers"][0].startswith("Step 0: ")
+    assert unsure["labelled"]["hits"] == 0 and unsure["answers"] == ["I am not sure."] * 2
+    # the command line: HFReflector on a tiny model runs end to end; openai needs a model name
+    report = run_benchmark("signal/trajectory_reflector_accuracy", ["--reflector", "self", "--model", "tiny", "--envs",
+                           "babyai/goto", "--episodes", "2", "--also", "", "--max-episode-steps", "4"], tmp_path)
+    assert report["reflector"]["kind"] == "self" and report["results"][0]["steps"] == 8
+    with pytest.raises(SystemExit):
+        bench.main(["--reflector", "openai", "--output", str(tmp_path / "x.json")])

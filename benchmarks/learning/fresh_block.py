@@ -20,8 +20,11 @@ Conditions (what the process's ``"auto"`` resolves to, forced by ``$RICOL_TRL_PR
 Every adapter is evaluated on the test block in each of ``--eval-precisions`` (default both), so
 the precision a policy was trained in and the one it acts in are separated.
 
-Runs are resumable (a finished training or evaluation is kept) and can be split between processes
-with ``--shard i/n``. The report gives, per condition, every seed's test success, the mean with
+Runs are resumable and can be split between processes with ``--shard i/n``: a finished training
+or evaluation is kept, and an interrupted training resumes from its last checkpoint (every training
+checkpoints every 5 optimizer steps, keeping one, and runs with ``--resume_from_checkpoint true``:
+``RESUMABLE``), so rerunning the same command after a kill or a session's end loses at most 5
+optimizer steps. The report gives, per condition, every seed's test success, the mean with
 its seed-level 95 % t-interval (:func:`ricol_trl.trajectories.seed_interval`) beside the pooled
 Wilson interval, the held-out agreement before training, and the time of each run. Seeds whose run
 folders are gone (another session's machine) join a report from the report they were written to,
@@ -49,6 +52,12 @@ CONDITIONS = {
     "bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--bf16", "false"]),
     "bf16_update_bf16": ({"RICOL_TRL_PRECISION": "bf16"}, ["--bf16", "true", "--use_cpu", "true"]),
 }
+
+
+#: every training checkpoints every few optimizer steps (the LoRA adapter, optimizer and RNG
+#: state: a few MB) and resumes from its last complete checkpoint, keeping the saved iterations:
+#: an interrupted training continues where it stopped instead of starting again
+RESUMABLE = ["--save_strategy", "steps", "--save_steps", "5", "--save_total_limit", "1", "--resume_from_checkpoint", "true"]
 
 
 def _run(command: list[str], env_extra: dict, log: Path) -> float:
@@ -80,7 +89,7 @@ def run_one(args, condition: str, seed: int) -> None:
         command = cli + ["train", "--config", args.config, "--output_dir", str(run_dir), "--seed", str(seed),
                          "--rollout_seed", str(10_000 * seed), "--eval_episodes", "0", "--disable_tqdm", "true",
                          *(["--model", args.model] if args.model != "default" else []), *args.train_env, *flags,
-                         *args.train_args]
+                         *RESUMABLE, *args.train_args]
         times["train_seconds"] = _run(command, env_extra, run_dir / "train.log")
         times_file.write_text(json.dumps(times))
     for precision in args.eval_precisions:
