@@ -243,6 +243,10 @@ class RolloutSettings:
             prepended to the zero-padded episode index to form ``episode_id``.
         progress (`bool`, defaults to `True`):
             show a tqdm progress bar over episodes.
+        wrap_env (`Callable`, *optional*):
+            applied to every environment the rollout makes, inside the ``max_episode_steps`` cap
+            (e.g. :func:`ricol_trl.experts.expert_start`'s wrapper: episodes that start part-way
+            along a planner's solution, the cap counting only the policy's steps).
     """
 
     greedy: bool = False
@@ -254,6 +258,7 @@ class RolloutSettings:
     keep_decisions: bool = False
     episode_id_prefix: str = ""
     progress: bool = True
+    wrap_env: Callable[[Any], Any] | None = None
 
     def __post_init__(self):
         if self.stop_on_repeat and not self.greedy:
@@ -383,6 +388,7 @@ class _Episodes:
                 env = _make(spec, self.env_kwargs, copy=shared)
                 if not shared and not isinstance(spec, str) and not _is_factory(spec):
                     self.borrowed.add(key)
+                env = self.settings.wrap_env(env) if self.settings.wrap_env is not None else env
                 self.pool[key] = TimeLimit(env, max_episode_steps) if max_episode_steps is not None else env
             env = self.pool[key]
             try:

@@ -100,6 +100,14 @@ def test_the_class_balanced_recipe_runs_as_written(tmp_path, capsys):
     assert summary["iterations"][0]["rows"] > 0 and summary["iterations"][0]["update_steps"] > 0
 
 
+def test_the_expert_start_recipe_runs_as_written(tmp_path, capsys):
+    path = ROOT / "examples" / "train_babyai_putnext_expert_start.yaml"
+    values = train_config_values(path)
+    assert values["expert_start"] == 1.0 and values["label_balance"] == 1.0 and values["reflector"] == "trajectory"
+    summary = run_example_shrunk(path, tmp_path / "run", capsys, max_episode_steps=4)
+    assert summary["iterations"][0]["rows"] > 0 and summary["iterations"][0]["update_steps"] > 0
+
+
 @pytest.mark.parametrize("path", [p for p in TRAIN_EXAMPLES if p.stem.startswith("train_babaisai_")], ids=lambda p: p.stem)
 def test_each_babaisai_recipe_runs_as_written(path, tmp_path, capsys):
     summary = run_example_shrunk(path, tmp_path / "run", capsys, max_episode_steps=4)

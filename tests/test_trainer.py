@@ -985,6 +985,29 @@ def test_label_balance_refuses_a_target_that_names_no_action_and_a_negative_expo
     config(tmp_path, advantage_estimator="expert", label_balance=0.5)   # accepted
 
 
+def test_expert_start_starts_training_episodes_along_the_planners_solution_and_evaluations_at_reset(tmp_path):
+    trainer = trainer_for(tmp_path, env="babyai/putnext", expert_start=0.9, num_iterations=1, episodes_per_iteration=4,
+                          num_envs=4, eval_episodes=4)
+    trainer.train()
+    rows = datasets.load_from_disk(str(tmp_path / "out/trajectories/iteration-0000/rows")).to_list()
+    first = [json.loads(r["env_state"]) for r in rows if r["step"] == 0]
+    assert len(first) == 4 and any(state["step"] > 0 for state in first)   # started past the reset state
+    assert all(r["step"] < 5 for r in rows)   # max_episode_steps counts the policy's steps only
+    evaluation = trainer._rollout(trainer.eval_env, [100_000, 100_001], greedy=True, prefix="e-", seed=0, max_episode_steps=3)
+    assert all(json.loads(r["env_state"])["step"] == 0 for r in evaluation.rows.to_list() if r["step"] == 0)
+
+
+def test_expert_start_is_refused_without_a_planner_offline_and_out_of_range(tmp_path):
+    with pytest.raises(ValueError, match="expert_start must be a number in \\[0, 1\\]"):
+        config(tmp_path, expert_start=2.0)
+    with pytest.raises(ValueError, match="planner for \\['babyai'\\] environments only"):
+        trainer_for(tmp_path, env="keydoor", reflector=KeyDoorHindsightReflector(), expert_start=0.5)
+    from ricol_trl.trainer import inputs
+
+    with pytest.raises(ValueError, match="an offline run plays none"):
+        inputs.check_environments(config(tmp_path, expert_start=0.5), "babyai/goto", None, offline=True)
+
+
 # ---------------------------------------------------------------------------------- held-out agreement
 def test_held_out_agreement_is_measured_on_fixed_unseen_states(tmp_path):
     trainer = trainer_for(tmp_path, agreement_states=10, num_iterations=2)

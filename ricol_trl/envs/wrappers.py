@@ -8,6 +8,9 @@
   that scores an episode only at its end (:class:`~ricol_trl.envs.trl_environment.TRLEnvironmentAdapter`)
   defines ``on_truncation() -> (reward, info)``: ``TimeLimit`` calls it on the step it cuts, and
   adds the reward and info to that step, so a cut episode is scored too.
+* :class:`ExpertStart` -- a reverse curriculum: after each ``reset`` a planner on the true state
+  plays the first ``k`` steps of a shortest solution, and the episode starts from there
+  (``RICOLConfig.expert_start``; :func:`ricol_trl.experts.expert_start` builds it).
 
 A wrapper passes every attribute it does not define through to the environment it wraps
 (``env.actions``, ``env.max_steps``, ``env.state()``); ``env.unwrapped`` is the innermost one.
@@ -16,9 +19,11 @@ Attributes are set on the wrapper, not passed through: set state on ``env.unwrap
 
 from __future__ import annotations
 
-from typing import Any
+import math
+import random
+from typing import Any, Callable
 
-__all__ = ["TextEnvWrapper", "OrderEnforcing", "TimeLimit"]
+__all__ = ["TextEnvWrapper", "OrderEnforcing", "TimeLimit", "ExpertStart"]
 
 
 class TextEnvWrapper:
@@ -124,3 +129,50 @@ class TimeLimit(TextEnvWrapper):
                     reward, info = reward + extra_reward, {**info, **extra_info}
             truncated = True
         return observation, reward, terminated, truncated, info
+
+
+class ExpertStart(TextEnvWrapper):
+    """Start each episode part-way along a planner's shortest solution.
+
+    After the wrapped environment's ``reset(seed)``, ``solve(state)`` -- a planner on the true
+    state ``info["state"]``, returning ``(distance, actions)``: the length of a shortest solution
+    (``None`` when it finds none) and the actions that start one -- gives the solution's length
+    ``L`` from the reset state. ``k`` is drawn uniformly from ``0 ... min(floor(fraction * L), L - 1)``
+    (so the mission is never complete when the policy takes over), under a generator seeded by
+    ``(seed, reset seed)``: the same reset seed starts at the same state. The planner then plays
+    ``k`` steps (the first of its actions each time) and ``reset`` returns the observation and info
+    of the state they reach, with ``info["expert_start_steps"] = k``. Those ``k`` steps are not the
+    policy's and are not returned as steps; a :class:`TimeLimit` outside this wrapper counts only
+    the policy's steps. Where the planner finds no solution, ``k`` is 0.
+
+    The planner reads the true state: a run with this wrapper has privileged start states, what
+    the policy *learns from* is still whatever its reflector knows.
+    """
+
+    def __init__(self, env: Any, solve: Callable[[dict], tuple[int | None, list[str]]], fraction: float, seed: int = 0):
+        if not 0.0 <= fraction <= 1.0 or math.isnan(fraction):
+            raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
+        super().__init__(env)
+        self.solve = solve
+        self.fraction = float(fraction)
+        self.seed = int(seed)
+
+    def reset(self, seed: int | None = None) -> tuple[str, dict[str, Any]]:
+        observation, info = self.env.reset(seed=seed)
+        if not isinstance(info.get("state"), dict):
+            raise ValueError(f"ExpertStart needs the true state in reset's info['state'] ({self.env_id} gives none)")
+        distance, _ = self.solve(info["state"])
+        most = 0 if not distance else min(math.floor(self.fraction * distance), distance - 1)
+        steps = random.Random(f"expert-start:{self.seed}:{seed}").randint(0, most) if most > 0 else 0
+        played = 0
+        while played < steps:
+            _, actions = self.solve(info["state"])
+            if not actions:   # the planner lost its way: start here
+                break
+            observation, _, terminated, truncated, info = self.env.step(actions[0])
+            played += 1
+            if terminated or truncated:   # never for a right planner (k < L): start afresh, unplayed
+                observation, info = self.env.reset(seed=seed)
+                played = 0
+                break
+        return observation, {**info, "expert_start_steps": played}

@@ -11,14 +11,23 @@ against:
 * :mod:`.keydoor` -- the key-door corridor solved exactly: values, advantages and optimal
   policies by backward induction.
 
-They import from :mod:`ricol_trl.envs` (the state formats) and nothing else of the package.
+:func:`expert_start` turns a planner into the :class:`~ricol_trl.envs.wrappers.ExpertStart`
+wrapper of ``RICOLConfig.expert_start`` (training episodes that start part-way along a shortest
+solution). They import from :mod:`ricol_trl.envs` (the state formats, the wrapper) and nothing
+else of the package.
 """
+
+from typing import Any, Callable
+
+from ..envs.wrappers import ExpertStart
 
 from .babaisai import BabaIsAIExpert, search
 from .babyai import BABYAI_ACTIONS, BabyAIPlan, plan_babyai
 from .keydoor import KeyDoorValues, exact_advantages, exact_values, optimal_policy
 
 __all__ = [
+    "expert_start",
+    "EXPERT_START_FAMILIES",
     "BabyAIPlan",
     "plan_babyai",
     "BABYAI_ACTIONS",
@@ -29,3 +38,29 @@ __all__ = [
     "optimal_policy",
     "exact_advantages",
 ]
+
+
+def _solve_babyai(state: dict) -> tuple[int | None, list[str]]:
+    plan = plan_babyai(state)
+    return plan.distance, plan.optimal_actions
+
+
+#: the environment families whose planner can start episodes (``RICOLConfig.expert_start``)
+EXPERT_START_FAMILIES = {"babyai": _solve_babyai}
+
+
+def expert_start(fraction: float, seed: int = 0) -> Callable[[Any], ExpertStart]:
+    """``wrap(env)``: ``env`` in :class:`~ricol_trl.envs.wrappers.ExpertStart` with its family's
+    planner (BabyAI: :func:`plan_babyai`, its first optimal action in ``BABYAI_ACTIONS`` order),
+    ``fraction`` and ``seed``. ``wrap`` raises ``ValueError`` for an environment of another family."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
+
+    def wrap(env: Any) -> ExpertStart:
+        family = str(getattr(env, "env_id", "")).split("/", 1)[0]
+        if family not in EXPERT_START_FAMILIES:
+            raise ValueError(f"expert_start has a planner for {sorted(EXPERT_START_FAMILIES)} environments only, "
+                             f"not {getattr(env, 'env_id', type(env).__name__)!r}: set expert_start=0")
+        return ExpertStart(env, EXPERT_START_FAMILIES[family], fraction, seed)
+
+    return wrap

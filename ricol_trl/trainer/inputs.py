@@ -179,11 +179,22 @@ def check_evaluation(eval_env: Any, eval_episodes: int) -> None:
 def check_environments(args, env: Any, eval_env: Any, offline: bool) -> dict[str, int | None]:
     """Make every environment given by id once (an unknown id fails here, with close matches)
     and return their own step caps; refuse a GiGPO layout that splits a group across processes
-    or environment kinds."""
+    or environment kinds, and ``expert_start`` offline or on an environment no planner serves."""
     step_caps = {}
     for spec in schedule.env_specs(env) + schedule.env_specs(eval_env):
         if isinstance(spec, str):
             step_caps[spec] = step_cap(spec, **(args.env_kwargs or {}))
+    if args.expert_start:
+        from ..experts import EXPERT_START_FAMILIES
+
+        if offline:
+            raise ValueError(f"expert_start={args.expert_start} sets where rollouts start; an offline run plays none: "
+                             "set expert_start=0")
+        for spec in schedule.env_specs(env):
+            family = str(spec if isinstance(spec, str) else getattr(spec, "env_id", "")).split("/", 1)[0]
+            if family not in EXPERT_START_FAMILIES:
+                raise ValueError(f"expert_start has a planner for {sorted(EXPERT_START_FAMILIES)} environments only, "
+                                 f"not {spec!r}: set expert_start=0")
     if args.advantage_estimator == "gigpo" and not offline:
         groups, kinds = args.episodes_per_iteration // args.group_size, max(len(schedule.env_specs(env)), 1)
         if groups < args.world_size or groups % (kinds * args.world_size if kinds > 1 else 1):

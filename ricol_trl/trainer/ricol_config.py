@@ -72,6 +72,15 @@ class RICOLConfig(TrainingArguments):
             0: the observation alone.
         rollout_temperature (`float`, defaults to `1.0`): sampling temperature over the action set
             while collecting; also the temperature of pi in the loss.
+        expert_start (`float`, defaults to `0.0`): a reverse curriculum with privileged start
+            states: each training episode starts where the environment family's planner, played
+            for k steps from the reset state, leaves it, k uniform in 0 ... min(floor(expert_start
+            * L), L - 1) for a shortest solution of length L (the same k for the same reset seed;
+            :class:`ricol_trl.envs.wrappers.ExpertStart`). The planner's k steps are not rows and
+            do not count toward ``max_episode_steps``. States near the goal that the policy seldom
+            reaches (an object carried beside its target) are then visited from the first
+            iteration. Evaluation episodes start from the reset state. BabyAI only; the planner
+            reads the true state (what the update learns from is still the reflector's). 0: off.
         max_episode_steps (`int` or `None`, defaults to `None`): optional cap on the length of the
             training episodes on top of the environment's own limit (evaluation has its own,
             ``eval_max_episode_steps``).
@@ -312,6 +321,7 @@ class RICOLConfig(TrainingArguments):
     label_balance: float = field(default=0.0, metadata={"help": "Exponent p of the rare-label weighting: a row weighs sum_a pi*(a) mass(a)^-p over the update's pool (0: off, 1: class-balanced; needs advantage_estimator labels or expert)."})
     history_window: int = field(default=DEFAULT_HISTORY_WINDOW, metadata={"help": "Past (observation, action) pairs in the prompt."})
     rollout_temperature: float = field(default=1.0, metadata={"help": "Sampling temperature over the action set."})
+    expert_start: float = field(default=0.0, metadata={"help": "Training episodes start k steps along the planner's shortest solution of length L, k uniform in 0..floor(expert_start*L) (BabyAI; 0: off)."})
     max_episode_steps: int | None = field(default=None, metadata={"help": "Optional cap on episode length."})
     rollout_seed: int = field(default=0, metadata={"help": "Base reset seed of the training episodes."})
     env_kwargs: dict | None = field(default=None, metadata={"help": "Keyword arguments of environments given by id."})
@@ -441,6 +451,8 @@ class RICOLConfig(TrainingArguments):
               f"reflector_timeout must be None or > 0 seconds, got {self.reflector_timeout!r}")
         check(_number(self.min_free_disk_mb) and self.min_free_disk_mb >= 0,
               f"min_free_disk_mb must be >= 0, got {self.min_free_disk_mb!r}")
+        check(_number(self.expert_start) and 0 <= self.expert_start <= 1,
+              f"expert_start must be a number in [0, 1] (a fraction of the planner's solution; 0: off), got {self.expert_start!r}")
         check(_number(self.label_balance) and 0 <= self.label_balance < float("inf"),
               f"label_balance must be a number >= 0 (0: every row weighs 1), got {self.label_balance!r}")
         check(_number(self.beta) and self.beta > 0, f"beta must be > 0, got {self.beta!r}")

@@ -35,6 +35,7 @@ from transformers import PreTrainedModel, Trainer, TrainerCallback
 from accelerate.utils import DistributedType
 from transformers.trainer_utils import rotate_checkpoints
 
+from ..experts import expert_start
 from ..iteration import Iteration, build_iteration
 from ..reflectors import ReflectionCache
 from ..rollout import Rollout, ScoringPolicy, run_rollouts
@@ -187,9 +188,11 @@ def _play_episodes(args: RICOLConfig, scorer, envs, seeds: list[int], greedy: bo
     from .. import prompts, rollout
     if not seeds:
         return Rollout(datasets.Dataset.from_list([], features=FEATURES), [], 0)
+    # training episodes (sampled) may start part-way along the planner's solution; evaluations never
+    wrap_env = expert_start(args.expert_start, args.seed) if args.expert_start and not greedy else None
     settings = rollout.RolloutSettings(greedy=greedy, stop_on_repeat=greedy, loop_escape=greedy and args.eval_loop_escape,
                                        max_episode_steps=max_episode_steps, max_env_failures=args.max_env_failures,
-                                       episode_id_prefix=prefix, progress=not args.disable_tqdm)
+                                       episode_id_prefix=prefix, progress=not args.disable_tqdm, wrap_env=wrap_env)
     return run_rollouts(ScoringPolicy(scorer, seed=seed), envs, num_episodes=len(seeds), num_envs=args.num_envs,
                         seeds=seeds, env_kwargs=args.env_kwargs, prompter=prompts.WindowedPrompter(args.history_window),
                         settings=settings)
