@@ -27,6 +27,7 @@ from .keydoor import KeyDoorValues, exact_advantages, exact_values, optimal_poli
 
 __all__ = [
     "expert_start",
+    "start_planner",
     "EXPERT_START_FAMILIES",
     "BabyAIPlan",
     "plan_babyai",
@@ -49,18 +50,25 @@ def _solve_babyai(state: dict) -> tuple[int | None, list[str]]:
 EXPERT_START_FAMILIES = {"babyai": _solve_babyai}
 
 
+def start_planner(env_id: str) -> Callable[[dict], tuple[int | None, list[str]]]:
+    """The planner that :class:`~ricol_trl.envs.wrappers.ExpertStart` needs for ``env_id``'s
+    family; ``ValueError`` for a family that has none."""
+    family = str(env_id).split("/", 1)[0]
+    if family not in EXPERT_START_FAMILIES:
+        raise ValueError(f"expert_start has a planner for {sorted(EXPERT_START_FAMILIES)} environments only, "
+                         f"not {env_id!r}: set expert_start=0")
+    return EXPERT_START_FAMILIES[family]
+
+
 def expert_start(fraction: float, seed: int = 0) -> Callable[[Any], ExpertStart]:
     """``wrap(env)``: ``env`` in :class:`~ricol_trl.envs.wrappers.ExpertStart` with its family's
-    planner (BabyAI: :func:`plan_babyai`, its first optimal action in ``BABYAI_ACTIONS`` order),
-    ``fraction`` and ``seed``. ``wrap`` raises ``ValueError`` for an environment of another family."""
+    planner (:func:`start_planner`; BabyAI: :func:`plan_babyai`, its first optimal action in
+    ``BABYAI_ACTIONS`` order), ``fraction`` and ``seed``. ``wrap`` raises ``ValueError`` for an
+    environment of another family."""
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
 
     def wrap(env: Any) -> ExpertStart:
-        family = str(getattr(env, "env_id", "")).split("/", 1)[0]
-        if family not in EXPERT_START_FAMILIES:
-            raise ValueError(f"expert_start has a planner for {sorted(EXPERT_START_FAMILIES)} environments only, "
-                             f"not {getattr(env, 'env_id', type(env).__name__)!r}: set expert_start=0")
-        return ExpertStart(env, EXPERT_START_FAMILIES[family], fraction, seed)
+        return ExpertStart(env, start_planner(getattr(env, "env_id", type(env).__name__)), fraction, seed)
 
     return wrap

@@ -185,16 +185,13 @@ def check_environments(args, env: Any, eval_env: Any, offline: bool) -> dict[str
         if isinstance(spec, str):
             step_caps[spec] = step_cap(spec, **(args.env_kwargs or {}))
     if args.expert_start:
-        from ..experts import EXPERT_START_FAMILIES
+        from ..experts import start_planner
 
         if offline:
             raise ValueError(f"expert_start={args.expert_start} sets where rollouts start; an offline run plays none: "
                              "set expert_start=0")
         for spec in schedule.env_specs(env):
-            family = str(spec if isinstance(spec, str) else getattr(spec, "env_id", "")).split("/", 1)[0]
-            if family not in EXPERT_START_FAMILIES:
-                raise ValueError(f"expert_start has a planner for {sorted(EXPERT_START_FAMILIES)} environments only, "
-                                 f"not {spec!r}: set expert_start=0")
+            start_planner(spec if isinstance(spec, str) else getattr(spec, "env_id", repr(spec)))
     if args.advantage_estimator == "gigpo" and not offline:
         groups, kinds = args.episodes_per_iteration // args.group_size, max(len(schedule.env_specs(env)), 1)
         if groups < args.world_size or groups % (kinds * args.world_size if kinds > 1 else 1):
