@@ -156,7 +156,7 @@ def measure(env_id: str, num_episodes: int, max_steps: int, seed: int, reflector
                 continue
             counts["judged"] += 1
             part["judged"] += 1
-            chance += len(set(optimal)) / len(json.loads(row["actions"]) if isinstance(row["actions"], str) else row["actions"])
+            chance += len(set(optimal)) / len(row["actions"])
             good = label.recommended_action in optimal
             counts["accurate"] += good
             part["accurate"] += good

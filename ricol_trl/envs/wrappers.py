@@ -150,7 +150,7 @@ class ExpertStart(TextEnvWrapper):
     """
 
     def __init__(self, env: Any, solve: Callable[[dict], tuple[int | None, list[str]]], fraction: float, seed: int = 0):
-        if not 0.0 <= fraction <= 1.0 or math.isnan(fraction):
+        if not 0.0 <= fraction <= 1.0:   # NaN fails the comparison too
             raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
         super().__init__(env)
         self.solve = solve
@@ -161,18 +161,17 @@ class ExpertStart(TextEnvWrapper):
         observation, info = self.env.reset(seed=seed)
         if not isinstance(info.get("state"), dict):
             raise ValueError(f"ExpertStart needs the true state in reset's info['state'] ({self.env_id} gives none)")
-        distance, _ = self.solve(info["state"])
+        distance, actions = self.solve(info["state"])
         most = 0 if not distance else min(math.floor(self.fraction * distance), distance - 1)
         steps = random.Random(f"expert-start:{self.seed}:{seed}").randint(0, most) if most > 0 else 0
         played = 0
-        while played < steps:
-            _, actions = self.solve(info["state"])
-            if not actions:   # the planner lost its way: start here
-                break
+        while played < steps and actions:   # no actions: the planner lost its way, start here
             observation, _, terminated, truncated, info = self.env.step(actions[0])
             played += 1
             if terminated or truncated:   # never for a right planner (k < L): start afresh, unplayed
                 observation, info = self.env.reset(seed=seed)
                 played = 0
                 break
+            if played < steps:   # the planner runs once per state, only where another step follows
+                _, actions = self.solve(info["state"])
         return observation, {**info, "expert_start_steps": played}
